@@ -1,0 +1,133 @@
+"""Config → (Setup, Params, Instance): the one place host-side values become arrays.
+
+Everything here runs before tracing, on validated :class:`vacjax.config.Config` values.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vacjax import forces
+from vacjax.config import Config
+from vacjax.models import MODEL_SPECS, nominal_link_masses, torque_limits
+from vacjax.rollout import Instance, Params, Setup
+
+
+def _dtype():
+    return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+
+
+def setup_from_config(cfg: Config, *, record_every: int | None = None) -> Setup:
+    noisy = any(v > 0 for v in cfg["plant.ft_noise_std"]) or any(
+        v > 0 for v in cfg["plant.acc_noise_std"]
+    )
+    return Setup(
+        model=cfg["sim.model"],
+        mode=cfg["sim.mode"],
+        surface=cfg["controller.surface"],
+        gain=cfg["controller.gain"],
+        bound=cfg["controller.bound"],
+        switching=cfg["controller.switching"],
+        afc=cfg["controller.afc"],
+        filter=cfg["controller.filter"],
+        dt=cfg["sim.dt"],
+        n_steps=cfg.n_steps,
+        record_every=cfg["sim.record_every"] if record_every is None else record_every,
+        transient_steps=int(round(cfg["metrics.transient"] / cfg["sim.dt"])),
+        hf_cutoff=min(cfg["metrics.hf_cutoff"], 0.45 / cfg["sim.dt"]),
+        vel_runaway=cfg["metrics.vel_runaway"],
+        qdot_runaway=cfg["metrics.qdot_runaway"],
+        noisy=noisy,
+    )
+
+
+def params_from_config(cfg: Config) -> Params:
+    f = lambda key: jnp.asarray(cfg[key], _dtype())
+    limits = torque_limits(cfg["sim.model"]) * cfg["plant.torque_limit_scale"]
+    return Params(
+        M=f("admittance.M"),
+        f_n=f("admittance.f_n"),
+        xdot_max=f("admittance.xdot_max"),
+        xdot_min=f("admittance.xdot_min"),
+        K_c=f("admittance.K_c"),
+        gamma=f("admittance.gamma"),
+        mu=f("admittance.mu"),
+        eps=f("admittance.eps"),
+        K=f("controller.K"),
+        phi=f("controller.phi"),
+        lam=f("controller.lam"),
+        Lambda=f("controller.Lambda"),
+        Q=f("controller.Q"),
+        filter_fc=f("controller.filter_fc"),
+        psmf_R=f("controller.psmf_R"),
+        delta_H=f("controller.delta_H"),
+        delta_S=f("controller.delta_S"),
+        delta_G=f("controller.delta_G"),
+        delta=f("controller.delta"),
+        eta=f("controller.eta"),
+        delta_scale=f("controller.delta_scale"),
+        bound_f_max=f("controller.bound_f_max"),
+        posture_kp=f("controller.posture_kp"),
+        posture_kd=f("controller.posture_kd"),
+        dls_threshold=f("plant.dls_threshold"),
+        dls_damping=f("plant.dls_damping"),
+        torque_limit=jnp.asarray(limits, _dtype()),
+    )
+
+
+def link_masses(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """(true, believed) link masses in kg, with ``plant.mass_error_scale`` applied:
+    m̂ = m · (m̂₀/m₀)^s, so s = 0 is the exact model and s = 1 the configured error."""
+    nominal = nominal_link_masses(cfg["sim.model"])
+    true = np.array(cfg["plant.true_masses"] or nominal, dtype=float)
+    believed = np.array(cfg["plant.model_masses"] or true, dtype=float)
+    s = cfg["plant.mass_error_scale"]
+    believed = true * (believed / true) ** s
+    return true, believed
+
+
+def profile_from_config(cfg: Config, key: jax.Array | None = None) -> forces.ForceProfile:
+    n = MODEL_SPECS[cfg["sim.model"]].n
+    name = cfg["force.profile"]
+    if name == "random":
+        key = jax.random.key(cfg.seed) if key is None else key
+        params = dict(cfg["force.params"])
+        params.setdefault("axes", (cfg["force.axis"],))
+        return forces.random_profile(key, n, duration=cfg["sim.duration"], **params)
+    return forces.make_profile(name, n, axis=cfg["force.axis"], **cfg["force.params"])
+
+
+def instance_from_config(cfg: Config, key: jax.Array | None = None) -> Instance:
+    """The nominal instance of a config (``key`` defaults to ``jax.random.key(seed)``)."""
+    dt = _dtype()
+    model = cfg["sim.model"]
+    spec = MODEL_SPECS[model]
+    nominal = nominal_link_masses(model)
+    true, believed = link_masses(cfg)
+    key = jax.random.key(cfg.seed) if key is None else key
+    q0 = cfg["sim.q0"] or spec.q0
+    return Instance(
+        true_scale=jnp.asarray(true / nominal, dt),
+        model_scale=jnp.asarray(believed / nominal, dt),
+        profile=jax.tree.map(lambda a: jnp.asarray(a, dt), profile_from_config(cfg, key)),
+        force_scale=jnp.asarray(cfg["force.scale"], dt),
+        ft_noise_std=jnp.asarray(cfg["plant.ft_noise_std"], dt),
+        ft_bias=jnp.asarray(cfg["plant.ft_bias"], dt),
+        acc_noise_std=jnp.asarray(cfg["plant.acc_noise_std"], dt),
+        q0=jnp.asarray(q0, dt),
+        ref_amplitude=jnp.asarray(cfg["reference.amplitude"], dt),
+        ref_freq=jnp.asarray(cfg["reference.freq"], dt),
+        ref_phase=jnp.asarray(cfg["reference.phase"], dt),
+        key=jax.random.key_data(key),
+    )
+
+
+def from_config(cfg: Config, *, record_every: int | None = None):
+    """(Setup, Params, Instance) of a config."""
+    return (
+        setup_from_config(cfg, record_every=record_every),
+        params_from_config(cfg),
+        instance_from_config(cfg),
+    )

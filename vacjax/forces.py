@@ -1,0 +1,573 @@
+"""Human interaction-force profiles as data.
+
+A force profile is a :class:`ForceProfile` — a pytree of fixed-shape arrays — so that a batch
+of simulated instances can each carry its own profile (``jax.vmap`` over the leading axis of
+every leaf) and one :func:`evaluate` serves all of them, under ``jit``, ``vmap`` and ``grad``.
+
+The profile is
+
+    f_h(t) = PL(knot_t, knot_f)(t) + sin_amp * sin(2π sin_freq t + sin_phase)
+
+where ``PL`` is piecewise-linear interpolation of the knots, held constant before the first
+and after the last knot. Every profile has exactly :data:`N_KNOTS` knots; shorter knot lists
+are padded by repeating the last knot (zero-length segments are handled exactly, so a repeated
+time also expresses an ideal step: the value is right-continuous at the step).
+
+Sign and units follow the task axes: N on translational axes, N·m on rotational ones. The
+seed's push (paper Fig. 5a) is negative (towards −x), so the defaults here use negative forces.
+
+Three ways to get a profile:
+
+* :func:`make_profile` — named, deterministic profiles (host-side numpy → jnp); see
+  :data:`PROFILES` for the list.
+* :func:`random_profile` — the random family, drawn from a PRNG key in pure JAX
+  (``jax.vmap(lambda k: random_profile(k, n, duration=8.0))(keys)``).
+* :func:`perturb_profile` — per-instance jitter of any profile (amplitude scale, time warp).
+
+:func:`stack_profiles` stacks a list of profiles into one batched profile.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "N_KNOTS",
+    "ForceProfile",
+    "evaluate",
+    "make_profile",
+    "PROFILES",
+    "PROFILE_DURATIONS",
+    "PROFILE_DEFAULTS",
+    "random_profile",
+    "perturb_profile",
+    "stack_profiles",
+]
+
+N_KNOTS = 16
+"""Fixed knot count of every profile (shorter knot lists are padded with the last knot)."""
+
+
+class ForceProfile(NamedTuple):
+    """Human force profile on ``n`` task axes (a pytree; batch it by stacking the leaves)."""
+
+    knot_t: jax.Array  # (N_KNOTS,) s, non-decreasing
+    knot_f: jax.Array  # (N_KNOTS, n) force per task axis at each knot
+    sin_amp: jax.Array  # (n,) additive sinusoid amplitude
+    sin_freq: jax.Array  # (n,) Hz
+    sin_phase: jax.Array  # (n,) rad
+
+    @property
+    def n_axes(self) -> int:
+        return self.knot_f.shape[-1]
+
+
+# ----------------------------------------------------------------------------------------------
+# Evaluation
+# ----------------------------------------------------------------------------------------------
+
+
+def evaluate(profile: ForceProfile, t) -> jax.Array:
+    """Force ``(n,)`` at time ``t`` (scalar, may be traced).
+
+    Piecewise-linear interpolation of the knots (constant beyond the ends; right-continuous at
+    repeated knot times) plus ``sin_amp * sin(2π sin_freq t + sin_phase)``. Differentiable in
+    ``t`` and in every leaf of ``profile``; zero-length segments never divide by zero, so
+    gradients stay finite. For a batch, ``jax.vmap(evaluate)(profiles, ts)`` or
+    ``jax.vmap(evaluate, (0, None))(profiles, t)``.
+    """
+    knot_t = jnp.asarray(profile.knot_t)
+    knot_f = jnp.asarray(profile.knot_f)
+    t = jnp.asarray(t, dtype=knot_t.dtype)
+    k = knot_t.shape[0]
+    # Segment [i-1, i] containing t; side='right' makes repeated times right-continuous.
+    i = jnp.clip(jnp.searchsorted(knot_t, t, side="right"), 1, k - 1)
+    t0, t1 = knot_t[i - 1], knot_t[i]
+    f0, f1 = knot_f[i - 1], knot_f[i]
+    dt = t1 - t0
+    zero_len = dt <= 0
+    w = jnp.where(zero_len, 0.0, (t - t0) / jnp.where(zero_len, 1.0, dt))
+    w = jnp.clip(w, 0.0, 1.0)
+    pl = f0 + w * (f1 - f0)
+    sin = profile.sin_amp * jnp.sin(2.0 * jnp.pi * profile.sin_freq * t + profile.sin_phase)
+    return pl + sin
+
+
+def stack_profiles(profiles: Sequence[ForceProfile]) -> ForceProfile:
+    """Stack profiles (same ``n``) into one batched profile with a leading batch axis."""
+    profiles = list(profiles)
+    if not profiles:
+        raise ValueError("stack_profiles: need at least one profile")
+    n = {p.knot_f.shape[-1] for p in profiles}
+    if len(n) != 1:
+        raise ValueError(f"stack_profiles: profiles have different axis counts {sorted(n)}")
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *profiles)
+
+
+# ----------------------------------------------------------------------------------------------
+# Named profiles (host side)
+# ----------------------------------------------------------------------------------------------
+
+
+def _pack(
+    times: Sequence[float],
+    values: Sequence[float],
+    n_axes: int,
+    axis: int,
+    *,
+    sin_amp: float = 0.0,
+    sin_freq: float = 0.0,
+    sin_phase: float = 0.0,
+) -> ForceProfile:
+    """Knots on one axis (others zero) → padded ForceProfile with jnp leaves."""
+    times = np.asarray(times, dtype=np.float64).reshape(-1)
+    values = np.asarray(values, dtype=np.float64).reshape(-1)
+    assert times.shape == values.shape and 1 <= times.size <= N_KNOTS
+    pad = N_KNOTS - times.size
+    times = np.concatenate([times, np.full(pad, times[-1])])
+    values = np.concatenate([values, np.full(pad, values[-1])])
+    knot_f = np.zeros((N_KNOTS, n_axes))
+    knot_f[:, axis] = values
+    amp = np.zeros(n_axes)
+    freq = np.zeros(n_axes)
+    phase = np.zeros(n_axes)
+    amp[axis], freq[axis], phase[axis] = sin_amp, sin_freq, sin_phase
+    f = lambda x: jnp.asarray(x, dtype=float)  # default float dtype (float32 unless x64)
+    return ForceProfile(f(times), f(knot_f), f(amp), f(freq), f(phase))
+
+
+def _paper_push(n_axes, axis, *, nominal, peak, times):
+    """The seed's push, paper Fig. 5a, on one axis.
+
+    Default timing (``times``, 8 knots, seconds):
+
+    ========  ==========================================
+    0.0–0.5   ramp 0 → ``nominal`` (−5 N, the nominal force f_n)
+    0.5–2.5   hold ``nominal``
+    2.5–3.0   ramp to ``peak`` (−7 N, a harder push)
+    3.0–4.0   hold ``peak``
+    4.0–4.5   ramp back to ``nominal``
+    4.5–6.0   hold ``nominal`` (velocity must stay at ẋ_max here)
+    6.0–6.5   release to 0
+    > 6.5     zero (scenario runs to ~8 s, :data:`PROFILE_DURATIONS`)
+    ========  ==========================================
+
+    The paper does not give exact timing. These times are chosen to match Fig. 5a's caption
+    ("higher velocity is maintained even if the interaction force restores the nominal level
+    from −7 N between 4–5 s"); the body text says "between 5–6 s" instead, which the ``times``
+    parameter can reproduce (e.g. ``times=[0, .5, 3, 3.5, 5, 5.5, 7, 7.5]``).
+    """
+    v = [0.0, nominal, nominal, peak, peak, nominal, nominal, 0.0]
+    return _pack(times, v, n_axes, axis)
+
+
+def _step(n_axes, axis, *, value, t0, rise):
+    """0 until ``t0``, linear rise to ``value`` over ``rise`` s (0 → ideal step), hold."""
+    return _pack([t0, t0 + rise], [0.0, value], n_axes, axis)
+
+
+def _ramp(n_axes, axis, *, slope, t0, t1):
+    """0 until ``t0``, slope ``slope`` (N/s) until ``t1``, then hold ``slope·(t1−t0)``."""
+    return _pack([t0, t1], [0.0, slope * (t1 - t0)], n_axes, axis)
+
+
+def _sine(n_axes, axis, *, amplitude, freq, offset, phase):
+    """``offset + amplitude·sin(2π freq t + phase)`` for all t (no knots used but the offset)."""
+    return _pack([0.0], [offset], n_axes, axis, sin_amp=amplitude, sin_freq=freq, sin_phase=phase)
+
+
+def _zero(n_axes, axis):
+    """No human force."""
+    return _pack([0.0], [0.0], n_axes, axis)
+
+
+def _pulse(n_axes, axis, *, value, t0, t1, rise):
+    """0, rise to ``value`` over [t0, t0+rise], hold, fall to 0 over [t1, t1+rise], 0 after."""
+    return _pack([t0, t0 + rise, t1, t1 + rise], [0.0, value, value, 0.0], n_axes, axis)
+
+
+def _following_grip(n_axes, axis, *, times, levels, sign, wobble_amp, wobble_freq):
+    """Human-following grip (paper Sec. 4, Fig. 18: "the human randomly changed the grabbing
+    force"): a smooth, slowly varying grip of 2–6 N magnitude.
+
+    Default: grip rises from 0 to 3 N over 0–0.5 s, then passes through a few bumps —
+    knots at 1.5, 2.5, …, 9.5 s with magnitudes 5.5, 2.5, 4, 5.5, 3, 4.5, 2.5, 5, 3.5 N
+    (linear in between, slopes ≤ 3 N/s) — and holds 3.5 N after 9.5 s (the human keeps
+    holding the handle). A ``wobble_amp`` = 0.5 N sinusoid at ``wobble_freq`` = 0.7 Hz is
+    added (zero at t = 0). ``sign`` = −1 applies it along −axis, like the seed's push.
+    """
+    return _pack(
+        times,
+        [sign * v + 0.0 for v in levels],
+        n_axes,
+        axis,
+        sin_amp=sign * wobble_amp,
+        sin_freq=wobble_freq,
+    )
+
+
+def _piecewise(n_axes, axis, *, times, values):
+    """User knots: piecewise-linear through (``times``, ``values``), constant beyond the ends."""
+    return _pack(times, values, n_axes, axis)
+
+
+# --- parameter validation ---------------------------------------------------------------------
+
+
+def _num(lo=-math.inf, hi=math.inf, lo_open=False):
+    what = "a finite number"
+    if lo > -math.inf:
+        what += f" {'>' if lo_open else '>='} {lo:g}"
+    if hi < math.inf:
+        what += f" <= {hi:g}"
+
+    def check(v):
+        if isinstance(v, bool):
+            return None
+        try:
+            x = float(v)
+        except (TypeError, ValueError):
+            return None
+        if not math.isfinite(x) or x > hi or (x <= lo if lo_open else x < lo):
+            return None
+        return x
+
+    return check, what
+
+
+def _seq(length=None, min_len=1, max_len=N_KNOTS, monotone=False):
+    what = "a sequence of finite numbers"
+    if length is not None:
+        what = f"a sequence of {length} finite numbers"
+    else:
+        what = f"a sequence of {min_len}–{max_len} finite numbers"
+    if monotone:
+        what += ", non-decreasing"
+
+    def check(v):
+        try:
+            x = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            return None
+        if x.ndim != 1 or not np.all(np.isfinite(x)):
+            return None
+        if length is not None and x.size != length:
+            return None
+        if not (min_len <= x.size <= max_len):
+            return None
+        if monotone and np.any(np.diff(x) < 0):
+            return None
+        return tuple(float(y) for y in x)
+
+    return check, what
+
+
+class _Spec(NamedTuple):
+    builder: Callable[..., ForceProfile]
+    description: str
+    defaults: dict[str, Any]
+    checks: dict[str, tuple]
+    duration: float
+    cross: Callable[[dict], str | None] | None = None  # cross-parameter check → error text
+
+
+_PAPER_TIMES = (0.0, 0.5, 2.5, 3.0, 4.0, 4.5, 6.0, 6.5)
+_GRIP_TIMES = (0.0, 0.5, 1.5, 2.5, 3.5, 4.5, 5.5, 6.5, 7.5, 8.5, 9.5)
+_GRIP_LEVELS = (0.0, 3.0, 5.5, 2.5, 4.0, 5.5, 3.0, 4.5, 2.5, 5.0, 3.5)
+
+_SPECS: dict[str, _Spec] = {
+    "paper-push": _Spec(
+        _paper_push,
+        "seed Fig. 5a push: 0→-5 N (0-0.5 s), -7 N (3-4 s), back to -5 N (4.5-6 s), release by 6.5 s",
+        dict(nominal=-5.0, peak=-7.0, times=_PAPER_TIMES),
+        dict(nominal=_num(), peak=_num(), times=_seq(length=8, monotone=True)),
+        8.0,
+    ),
+    "step": _Spec(
+        _step,
+        "0 until t0, rise to value over `rise` s, hold",
+        dict(value=-5.0, t0=0.5, rise=1e-3),
+        dict(value=_num(), t0=_num(), rise=_num(lo=0.0)),
+        3.0,
+    ),
+    "ramp": _Spec(
+        _ramp,
+        "0 until t0, slope N/s until t1, then hold",
+        dict(slope=-5.0, t0=0.5, t1=1.5),
+        dict(slope=_num(), t0=_num(), t1=_num()),
+        3.0,
+        lambda p: None if p["t1"] >= p["t0"] else f"t1={p['t1']!r} < t0={p['t0']!r}; expected t1 >= t0",
+    ),
+    "sine": _Spec(
+        _sine,
+        "offset + amplitude*sin(2*pi*freq*t + phase)",
+        dict(amplitude=3.0, freq=0.5, offset=0.0, phase=0.0),
+        dict(amplitude=_num(), freq=_num(lo=0.0), offset=_num(), phase=_num()),
+        6.0,
+    ),
+    "zero": _Spec(_zero, "no human force", {}, {}, 5.0),
+    "pulse": _Spec(
+        _pulse,
+        "0, value on [t0, t1] (edges `rise` s long), 0 after",
+        dict(value=-5.0, t0=0.5, t1=1.5, rise=1e-3),
+        dict(value=_num(), t0=_num(), t1=_num(), rise=_num(lo=0.0)),
+        3.0,
+        lambda p: None
+        if p["t1"] >= p["t0"] + p["rise"]
+        else f"t1={p['t1']!r} < t0+rise={p['t0'] + p['rise']!r}; expected t1 >= t0 + rise",
+    ),
+    "following-grip": _Spec(
+        _following_grip,
+        "human-following grip: smooth bumps of 2-6 N (sign -1), 0.5 N 0.7 Hz wobble, ~10 s",
+        dict(times=_GRIP_TIMES, levels=_GRIP_LEVELS, sign=-1.0, wobble_amp=0.5, wobble_freq=0.7),
+        dict(
+            times=_seq(monotone=True),
+            levels=_seq(),
+            sign=_num(),
+            wobble_amp=_num(),
+            wobble_freq=_num(lo=0.0),
+        ),
+        10.0,
+        lambda p: None
+        if len(p["times"]) == len(p["levels"])
+        else f"times has {len(p['times'])} entries, levels {len(p['levels'])}; expected equal lengths",
+    ),
+    "piecewise": _Spec(
+        _piecewise,
+        f"user knots: piecewise-linear through times/values (<= {N_KNOTS} knots)",
+        dict(times=(0.0, 1.0), values=(0.0, -5.0)),
+        dict(times=_seq(monotone=True), values=_seq()),
+        5.0,
+        lambda p: None
+        if len(p["times"]) == len(p["values"])
+        else f"times has {len(p['times'])} entries, values {len(p['values'])}; expected equal lengths",
+    ),
+}
+
+PROFILES: dict[str, str] = {name: s.description for name, s in _SPECS.items()}
+"""Named profile → one-line description."""
+
+PROFILE_DEFAULTS: dict[str, dict[str, Any]] = {name: dict(s.defaults) for name, s in _SPECS.items()}
+"""Named profile → default parameters (copies; editing them changes nothing)."""
+
+PROFILE_DURATIONS: dict[str, float] = {name: s.duration for name, s in _SPECS.items()}
+"""Named profile → suggested scenario length in seconds (with default parameters)."""
+
+# Attach the builders' timing docs to the public function for help().
+_docs = "\n".join(
+    f"``{name}``\n    {(_SPECS[name].builder.__doc__ or '').strip()}\n" for name in _SPECS
+)
+
+
+def make_profile(name: str, n_axes: int, axis: int = 0, **params) -> ForceProfile:
+    """Named force profile on task axis ``axis`` of ``n_axes`` (other axes zero).
+
+    ``params`` override the profile's defaults (:data:`PROFILE_DEFAULTS`). Raises
+    ``ValueError`` for an unknown name (listing the known ones), an unknown parameter, or a
+    parameter value of the wrong kind (naming the parameter, the value and what was expected).
+    """
+    if name not in _SPECS:
+        raise ValueError(
+            f"unknown force profile {name!r}; known profiles: {', '.join(sorted(_SPECS))}"
+        )
+    spec = _SPECS[name]
+    if isinstance(n_axes, bool) or not isinstance(n_axes, (int, np.integer)) or n_axes < 1:
+        raise ValueError(f"make_profile({name!r}): n_axes={n_axes!r}; expected an integer >= 1")
+    if isinstance(axis, bool) or not isinstance(axis, (int, np.integer)) or not 0 <= axis < n_axes:
+        raise ValueError(
+            f"make_profile({name!r}): axis={axis!r}; expected an integer in [0, {n_axes - 1}]"
+        )
+    expected = ", ".join(spec.defaults) or "(none)"
+    p = dict(spec.defaults)
+    for k, v in params.items():
+        if k not in spec.checks:
+            raise ValueError(
+                f"make_profile({name!r}): unknown parameter {k!r} (value {v!r}); "
+                f"expected one of: {expected}"
+            )
+        check, what = spec.checks[k]
+        x = check(v)
+        if x is None:
+            raise ValueError(f"make_profile({name!r}): parameter {k!r}={v!r}; expected {what}")
+        p[k] = x
+    if spec.cross is not None:
+        msg = spec.cross(p)
+        if msg:
+            raise ValueError(f"make_profile({name!r}): {msg}")
+    return spec.builder(int(n_axes), int(axis), **p)
+
+
+if make_profile.__doc__:  # None under python -OO
+    make_profile.__doc__ += "\n    Named profiles:\n\n" + "\n".join(
+        "    " + line for line in _docs.splitlines()
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Random family (pure JAX)
+# ----------------------------------------------------------------------------------------------
+
+
+def _concrete(x):
+    try:
+        return float(x)
+    except (TypeError, jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+        return None
+
+
+def random_profile(
+    key: jax.Array,
+    n_axes: int,
+    *,
+    duration,
+    axes: Sequence[int] = (0,),
+    amplitude=(2.0, 8.0),
+    max_slope=40.0,
+    n_knots: int = N_KNOTS,
+    bandwidth_hz=3.0,
+    sign: float | None = -1.0,
+) -> ForceProfile:
+    """Random human push: piecewise-linear knots drawn from ``key`` (pure JAX, vmappable).
+
+    * ``n_knots`` knots (static, 3..N_KNOTS; padded to N_KNOTS) at sorted random times on
+      ``[0, duration]``, the first at t=0 and the last at t=duration, both with force 0.
+      Consecutive knots are at least ``1/(2·bandwidth_hz)`` s apart (the time a human needs to
+      reverse a push at ``bandwidth_hz``); the slack is spread with a flat Dirichlet draw.
+    * Interior knot magnitudes are drawn uniformly in ``amplitude = (lo, hi)``, independently
+      per axis in ``axes`` (other axes zero), times ``sign`` (±1), or a random ±1 per axis
+      when ``sign is None``. Knots are then limited, in order, so that every segment's slope is
+      at most ``max_slope`` N/s and ``|f(t)| <= max_slope·min(t, duration−t)``; hence the force
+      leaves and returns to 0 within the slope limit, ``|f| <= hi`` everywhere, and knots near
+      the ends may be below ``lo``.
+    * No sinusoid (``sin_amp = 0``).
+
+    ``duration``, ``amplitude``, ``max_slope``, ``bandwidth_hz`` may be traced; ``n_axes``,
+    ``axes``, ``n_knots`` are static. Raises ``ValueError`` if (when concrete)
+    ``(n_knots−1)/(2·bandwidth_hz) > duration``. Batch: ``jax.vmap(lambda k:
+    random_profile(k, n, duration=T))(jax.random.split(key, B))``.
+    """
+    axes = tuple(int(a) for a in axes)
+    if not axes or any(not 0 <= a < n_axes for a in axes) or len(set(axes)) != len(axes):
+        raise ValueError(
+            f"random_profile: axes={axes!r}; expected distinct integers in [0, {n_axes - 1}]"
+        )
+    if not 3 <= int(n_knots) <= N_KNOTS:
+        raise ValueError(f"random_profile: n_knots={n_knots!r}; expected an integer in [3, {N_KNOTS}]")
+    n_knots = int(n_knots)
+    c_dur, c_bw = _concrete(duration), _concrete(bandwidth_hz)
+    if c_dur is not None and c_bw is not None:
+        if c_bw <= 0:
+            raise ValueError(f"random_profile: bandwidth_hz={bandwidth_hz!r}; expected > 0")
+        if (n_knots - 1) / (2 * c_bw) > c_dur:
+            raise ValueError(
+                f"random_profile: duration={duration!r} is too short for n_knots={n_knots} at "
+                f"bandwidth_hz={bandwidth_hz!r}; expected duration >= (n_knots-1)/(2*bandwidth_hz)"
+                f" = {(n_knots - 1) / (2 * c_bw):g} s (use fewer knots)"
+            )
+    dtype = jnp.result_type(float)
+    duration = jnp.asarray(duration, dtype)
+    lo, hi = (jnp.asarray(a, dtype) for a in amplitude)
+    s = jnp.asarray(max_slope, dtype)
+    min_gap = 1.0 / (2.0 * jnp.asarray(bandwidth_hz, dtype))
+
+    na = len(axes)
+    n_gaps = n_knots - 1
+    # One draw for everything (each separate threefry call costs compile time).
+    u = jax.random.uniform(key, (n_gaps + (n_knots - 2) * na + na,), dtype)
+    u_gap, u_amp, u_sign = u[:n_gaps], u[n_gaps:-na], u[-na:]
+
+    slack = jnp.maximum(duration - n_gaps * min_gap, 0.0)
+    # Flat Dirichlet weights = normalised Exp(1) draws.
+    e = -jnp.log1p(-u_gap)
+    w = e / jnp.sum(e)
+    gaps = min_gap + slack * w
+    t = jnp.concatenate([jnp.zeros(1, dtype), jnp.cumsum(gaps)])
+    t = t.at[-1].set(duration)  # exact end despite rounding
+    t = jnp.minimum(t, duration)
+    gaps = jnp.diff(t)
+
+    mag = lo + (hi - lo) * u_amp.reshape(n_knots - 2, na)
+    if sign is None:
+        sgn = jnp.where(u_sign < 0.5, 1.0, -1.0).astype(dtype)
+    else:
+        sgn = jnp.full((na,), jnp.sign(jnp.asarray(sign, dtype)))
+    # Envelope reachable from 0 at both ends within the slope limit.
+    env = s * jnp.minimum(t[1:-1], duration - t[1:-1])
+    target = sgn * jnp.minimum(mag, env[:, None])
+
+    def limit(prev, xs):
+        tgt, g = xs
+        f = jnp.clip(tgt, prev - s * g, prev + s * g)
+        return f, f
+
+    _, interior = jax.lax.scan(limit, jnp.zeros(na, dtype), (target, gaps[:-1]))
+    vals = jnp.concatenate([jnp.zeros((1, na), dtype), interior, jnp.zeros((1, na), dtype)])
+
+    pad = N_KNOTS - n_knots
+    t = jnp.concatenate([t, jnp.full((pad,), t[-1])])
+    vals = jnp.concatenate([vals, jnp.zeros((pad, na), dtype)])
+    knot_f = jnp.zeros((N_KNOTS, n_axes), dtype).at[:, jnp.asarray(axes)].set(vals)
+    z = jnp.zeros((n_axes,), dtype)
+    return ForceProfile(t, knot_f, z, z, z)
+
+
+# ----------------------------------------------------------------------------------------------
+# Per-instance jitter
+# ----------------------------------------------------------------------------------------------
+
+_WARP_POINTS = 16
+
+
+def perturb_profile(
+    key: jax.Array,
+    profile: ForceProfile,
+    *,
+    time_jitter=0.1,
+    amplitude_jitter=0.1,
+) -> ForceProfile:
+    """Jitter one profile (pure JAX; vmap over keys to make a batch of variants).
+
+    * Amplitude: each axis is scaled by ``1 + ε``, ``ε ~ U(−amplitude_jitter,
+      amplitude_jitter)`` (one ε per axis for its knots and its sinusoid, so plateaus stay
+      plateaus).
+    * Time: knot times go through a random monotone warp ``t ↦ t + δ(t)``: δ is
+      piecewise-linear through 16 evenly spaced points, spacing
+      ``h = max(4·time_jitter, span/13)`` starting at ``knot_t[0] − h`` (so they cover all
+      knots), with values ``U(−time_jitter, time_jitter)``. Since ``h ≥ 4·time_jitter`` the
+      warp's slope is ≥ 1/2: each knot moves by at most ``time_jitter``, order is kept,
+      repeated knots (ideal steps, padding) stay together, and close knots (a fast rise)
+      move almost together, so edges shift in time without changing shape. Knots at
+      t >= 0 are kept at t >= 0.
+      Sinusoid frequency and phase are not changed.
+    """
+    knot_t = jnp.asarray(profile.knot_t)
+    dtype = knot_t.dtype
+    n = profile.knot_f.shape[-1]
+    u = jax.random.uniform(key, (n + _WARP_POINTS,), dtype, -1.0, 1.0)  # one draw
+    aj = jnp.asarray(amplitude_jitter, dtype)
+    scale = 1.0 + u[:n] * aj
+
+    t_lo, t_hi = knot_t[0], knot_t[-1]
+    span = t_hi - t_lo
+    tj = jnp.abs(jnp.asarray(time_jitter, dtype))
+    h = jnp.maximum(jnp.maximum(4.0 * tj, span / (_WARP_POINTS - 3)), 1e-6)
+    grid = t_lo - h + h * jnp.arange(_WARP_POINTS, dtype=dtype)
+    delta = u[n:] * tj
+    new_t = knot_t + jnp.interp(knot_t, grid, delta)
+    # Guard against rounding (and the degenerate span=0 case): keep non-decreasing.
+    new_t = jax.lax.cummax(new_t)
+    # Knots at t >= 0 stay at t >= 0 (a profile that starts at 0 N at t=0 still does).
+    new_t = jnp.maximum(new_t, jnp.minimum(knot_t[0], 0.0))
+
+    return ForceProfile(
+        knot_t=new_t,
+        knot_f=profile.knot_f * scale,
+        sin_amp=profile.sin_amp * scale,
+        sin_freq=profile.sin_freq,
+        sin_phase=profile.sin_phase,
+    )

@@ -1,0 +1,305 @@
+"""The plant: MJX rigid-body terms, per-instance link masses, and the Cartesian dynamics of SPEC §2.
+
+Design (why this is fast and still exact):
+
+* Kinematics, the handle Jacobian J and J̇q̇ do not depend on mass: they are computed **once per
+  step** (``mjx.kinematics``, ``mjx.com_pos``, ``mjx.com_vel`` on the nominal model) and shared by
+  the plant and the controller's believed model.
+* Scaling a link's mass by s scales its inertia by s and keeps its centre of mass (SPEC §2), so the
+  link's spatial inertia (``cinert``) scales by exactly s. The composite-rigid-body (``crb``) and
+  Newton–Euler (``rne``) passes are linear in ``cinert`` and frame-invariant, so the true plant's
+  and the believed model's H(q) and C q̇ + G come from the same frames with ``cinert`` scaled per
+  instance — no batched ``mjx.Model``, no second ``mjx.forward``. ``mjx`` only ever reads the
+  masses through ``cinert`` here (contacts and constraints are off), which tests/test_plant.py
+  checks against MuJoCo C models compiled with the same masses.
+* The plant advances with MuJoCo's semi-implicit Euler (q̇ ← q̇ + Δt q̈, q ← q + Δt q̇), the
+  integrator of the MJCF, from q̈ = H⁻¹(τ + Jᵀ f_h − (C q̇ + G)).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+from mujoco.mjx._src import support as mjx_support
+
+from vacjax import models as _models
+from vacjax.models import ModelSpec
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Plant:
+    """A shipped model ready for MJX, with the static facts the step needs.
+
+    The MJX model is a constant of the traced program (shared by every instance); what varies per
+    instance are the link-mass *scales* passed to :func:`dynamics_terms`.
+    """
+
+    spec: ModelSpec
+    mjx_model: mjx.Model
+    data0: mjx.Data
+    site_id: int
+    site_body: int
+    link_bodies: np.ndarray  # (n_links,) body ids
+    nominal_masses: np.ndarray  # (n_links,) kg
+    torque_limits: np.ndarray  # (nv,) N·m
+    jnt_range: np.ndarray  # (nv, 2) rad, NaN where unlimited in the real arm
+    dtype: jnp.dtype
+
+    @property
+    def nv(self) -> int:
+        return int(self.mjx_model.nv)
+
+    @property
+    def n(self) -> int:
+        return self.spec.n
+
+    @property
+    def n_links(self) -> int:
+        return len(self.link_bodies)
+
+    def body_scale(self, link_scale: jax.Array) -> jax.Array:
+        """(n_links,) link mass scales → (nbody,) scales (1 for bodies that do not move)."""
+        ones = jnp.ones((self.mjx_model.nbody,), dtype=link_scale.dtype)
+        return ones.at[self.link_bodies].set(link_scale)
+
+    def mass_scale(self, masses: jax.Array) -> jax.Array:
+        """Link masses (kg) → scales relative to the compiled model."""
+        return jnp.asarray(masses) / jnp.asarray(self.nominal_masses, dtype=self.dtype)
+
+
+@functools.lru_cache(maxsize=None)
+def _load_plant(name: str, x64: bool) -> Plant:
+    spec = _models.MODEL_SPECS[name]
+    mj = _models.load_mj_model(name)
+    mx = mjx.put_model(mj)
+    d0 = mjx.make_data(mx)
+    site_id = int(mj.site("handle").id)
+    jnt_range = np.full((mj.nv, 2), np.nan)
+    for j in range(mj.njnt):
+        lo, hi = mj.jnt_range[j]
+        if hi > lo:
+            jnt_range[mj.jnt_dofadr[j]] = (lo, hi)
+    return Plant(
+        spec=spec,
+        mjx_model=mx,
+        data0=d0,
+        site_id=site_id,
+        site_body=int(mj.site_bodyid[site_id]),
+        link_bodies=_models.link_bodies(mj),
+        nominal_masses=_models.nominal_link_masses(name),
+        torque_limits=_models.torque_limits(name),
+        jnt_range=jnt_range,
+        dtype=jnp.float64 if x64 else jnp.float32,
+    )
+
+
+def load_plant(name: str) -> Plant:
+    """Load a shipped model by name (``planar2``, ``gen3_planar3``, ``gen3``) for MJX.
+
+    The dtype follows JAX's x64 flag at the time of the call (float32 by default; load inside
+    ``jax.enable_x64(True)`` for float64).
+    """
+    if name not in _models.MODEL_SPECS:
+        raise ValueError(
+            f"sim.model = {name!r}: unknown model; expected one of {sorted(_models.MODEL_SPECS)}"
+        )
+    return _load_plant(name, bool(jax.config.jax_enable_x64))
+
+
+class Kinematics(NamedTuple):
+    """Mass-independent task-space kinematics of the handle at one state.
+
+    x: (n,) task position (m; rad for rotational rows — ψ = yaw for the planar arm; for the
+       spatial arm the rotational rows hold the rotation vector of the handle orientation).
+    xdot: (n,) task velocity J q̇.
+    J: (n, nv) task Jacobian (rows of jacp; jacr).
+    Jdot_qdot: (n,) J̇ q̇.
+    R: (3, 3) handle orientation (world from site).
+    """
+
+    x: jax.Array
+    xdot: jax.Array
+    J: jax.Array
+    Jdot_qdot: jax.Array
+    R: jax.Array
+
+
+class JointDynamics(NamedTuple):
+    """H(q): (nv, nv) mass matrix; bias: (nv,) C(q, q̇) q̇ + G(q) (MuJoCo's qfrc_bias)."""
+
+    H: jax.Array
+    bias: jax.Array
+
+
+def _rotation_vector(R: jax.Array) -> jax.Array:
+    """log map SO(3) → R³, where-safe at the identity and away from π."""
+    cos = jnp.clip((jnp.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    w = jnp.stack([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    sin2 = jnp.sqrt(jnp.maximum(jnp.sum(w * w), 1e-30))  # = 2 sin θ
+    theta = jnp.arctan2(sin2 / 2.0, cos)
+    small = theta < 1e-4
+    theta_safe = jnp.where(small, 1.0, theta)
+    factor = jnp.where(small, 0.5 + theta**2 / 12.0, theta_safe / jnp.where(small, 1.0, sin2))
+    return factor * w
+
+
+def task_position(spec: ModelSpec, pos: jax.Array, R: jax.Array) -> jax.Array:
+    """Task coordinates from the handle's position and orientation."""
+    rot = _rotation_vector(R)
+    parts = []
+    for a in spec.axes:
+        if a in ("x", "y", "z"):
+            parts.append(pos[_models.ROW_INDEX[a]])
+        elif spec.n < 6 and a == "rz":
+            parts.append(jnp.arctan2(R[1, 0], R[0, 0]))  # planar yaw ψ
+        else:
+            parts.append(rot[_models.ROW_INDEX[a] - 3])
+    return jnp.stack(parts)
+
+
+def state_terms(
+    plant: Plant, qpos: jax.Array, qvel: jax.Array, link_scales: jax.Array
+) -> tuple[Kinematics, tuple[JointDynamics, ...], mjx.Data]:
+    """Everything a control step needs at (q, q̇), for several mass hypotheses at once.
+
+    Args:
+      qpos, qvel: (nv,) joint angles (rad) and rates (rad/s).
+      link_scales: (k, n_links) link-mass scales relative to the compiled model — row 0 is the
+        true plant, row 1 the controller's believed model, etc.
+
+    Returns:
+      (kinematics, one JointDynamics per row of link_scales, the MJX data after kinematics).
+    """
+    m = plant.mjx_model
+    d = plant.data0.replace(qpos=qpos, qvel=qvel)
+    d = mjx.kinematics(m, d)
+    d = mjx.com_pos(m, d)
+    d = mjx.com_vel(m, d)
+
+    point = d.site_xpos[plant.site_id]
+    jacp, jacr = mjx.jac(m, d, point, plant.site_body)
+    jdp, jdr = mjx_support.jac_dot(m, d, point, plant.site_body)
+    full = jnp.concatenate([jacp.T, jacr.T], axis=0)  # (6, nv)
+    full_dot = jnp.concatenate([jdp.T, jdr.T], axis=0)
+    rows = np.array(plant.spec.rows)
+    J = full[rows]
+    Jdot_qdot = full_dot[rows] @ qvel
+    R = d.site_xmat[plant.site_id].reshape(3, 3)
+    x = task_position(plant.spec, point, R)
+    kin = Kinematics(x=x, xdot=J @ qvel, J=J, Jdot_qdot=Jdot_qdot, R=R)
+
+    cinert = d._impl.cinert
+
+    def dynamics(link_scale):
+        scale = plant.body_scale(link_scale)
+        dd = d.tree_replace({"_impl.cinert": cinert * scale[:, None]})
+        dd = mjx.crb(m, dd)
+        dd = mjx.rne(m, dd)
+        return JointDynamics(H=mjx.full_m(m, dd), bias=dd.qfrc_bias)
+
+    dyns = tuple(dynamics(link_scales[i]) for i in range(link_scales.shape[0]))
+    return kin, dyns, d
+
+
+# --------------------------------------------------------------------------------------------
+# Cartesian dynamics (SPEC §2, eq. 13–14) and damped least squares
+# --------------------------------------------------------------------------------------------
+
+
+def safe_sqrt(x: jax.Array, eps: float = 1e-30) -> jax.Array:
+    """√x with a finite gradient at 0 (the where trick keeps NaN out of the unused branch)."""
+    pos = x > eps
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def dls_damping(J: jax.Array, threshold: float, k0: float) -> jax.Array:
+    """k² of the damped least-squares inverse: 0 above the manipulability threshold w₀,
+    k₀²(1 − w/w₀)² below it (Nakamura; Buss, 'Introduction to inverse kinematics with Jacobian
+    transpose, pseudoinverse and damped least squares methods', 2004). w = √det(J Jᵀ)."""
+    w = safe_sqrt(jnp.linalg.det(J @ J.T))
+    ratio = jnp.where(threshold > 0, w / jnp.maximum(threshold, 1e-30), 1.0)
+    return jnp.where(ratio < 1.0, (k0 * (1.0 - ratio)) ** 2, 0.0)
+
+
+def manipulability(J: jax.Array) -> jax.Array:
+    return safe_sqrt(jnp.linalg.det(J @ J.T))
+
+
+def dls_inverse(J: jax.Array, k2: jax.Array) -> jax.Array:
+    """J# = Jᵀ (J Jᵀ + k² I)⁻¹ — equals J⁻¹ for square, well-conditioned J when k² = 0."""
+    n = J.shape[0]
+    A = J @ J.T + k2 * jnp.eye(n, dtype=J.dtype)
+    return jnp.linalg.solve(A, J).T
+
+
+class TaskDynamics(NamedTuple):
+    """Cartesian dynamics H_w ẍ + (S_w + G_w) = u + f_h at the handle.
+
+    H_w: (n, n) task inertia (J#ᵀ H J# for a square arm; Λ = (J H⁻¹ Jᵀ)⁻¹ when redundant).
+    SG_w: (n,) S_w + G_w = J#ᵀ(C q̇ + G) − H_w J̇ q̇ (μ + p in operational space).
+    """
+
+    H_w: jax.Array
+    SG_w: jax.Array
+
+
+def task_dynamics(
+    form: str, dyn: JointDynamics, J: jax.Array, Jdot_qdot: jax.Array, k2: jax.Array
+) -> TaskDynamics:
+    """Task-space dynamics from joint-space terms. ``form`` is static ('inverse'|'operational')."""
+    if form == "inverse":
+        Jp = dls_inverse(J, k2)
+        H_w = Jp.T @ dyn.H @ Jp
+        SG_w = Jp.T @ dyn.bias - H_w @ Jdot_qdot
+    elif form == "operational":
+        Hinv_Jt = jnp.linalg.solve(dyn.H, J.T)  # (nv, n)
+        Hinv_b = jnp.linalg.solve(dyn.H, dyn.bias)
+        n = J.shape[0]
+        Lambda_inv = J @ Hinv_Jt + k2 * jnp.eye(n, dtype=J.dtype)
+        H_w = jnp.linalg.inv(Lambda_inv)
+        H_w = 0.5 * (H_w + H_w.T)
+        SG_w = H_w @ (J @ Hinv_b - Jdot_qdot)
+    else:  # pragma: no cover
+        raise ValueError(f"unknown dynamics form {form!r}")
+    return TaskDynamics(H_w=H_w, SG_w=SG_w)
+
+
+def null_space_projector(dyn: JointDynamics, J: jax.Array, H_w: jax.Array) -> jax.Array:
+    """Dynamically consistent null-space projector Nᵀ = I − Jᵀ J̄ᵀ, J̄ = H⁻¹ Jᵀ Λ (Khatib 1987):
+    a torque Nᵀ τ₀ produces no task-space acceleration."""
+    Jbar = jnp.linalg.solve(dyn.H, J.T) @ H_w  # (nv, n)
+    nv = J.shape[1]
+    return jnp.eye(nv, dtype=J.dtype) - J.T @ Jbar.T
+
+
+def forward_dynamics(dyn: JointDynamics, tau: jax.Array) -> jax.Array:
+    """q̈ = H⁻¹ (τ − (C q̇ + G)) with τ the total applied joint torque."""
+    cho = jax.scipy.linalg.cho_factor(dyn.H)
+    return jax.scipy.linalg.cho_solve(cho, tau - dyn.bias)
+
+
+def euler(qpos: jax.Array, qvel: jax.Array, qacc: jax.Array, dt: float):
+    """MuJoCo's semi-implicit Euler for hinge joints."""
+    qvel = qvel + dt * qacc
+    return qpos + dt * qvel, qvel
+
+
+def mjx_model_with_masses(plant: Plant, masses: jax.Array) -> mjx.Model:
+    """An MJX model whose link masses (and inertias, scaled alike) are ``masses`` (kg).
+
+    Used by the physics-only reference path (``mjx.step``) and tests; the closed loop itself
+    never needs it (see the module docstring)."""
+    m = plant.mjx_model
+    scale = plant.body_scale(plant.mass_scale(masses))
+    return m.tree_replace(
+        {
+            "body_mass": m.body_mass * scale,
+            "body_inertia": m.body_inertia * scale[:, None],
+        }
+    )

@@ -1,0 +1,480 @@
+"""The closed loop: one pure control step, ``lax.scan`` over time, ``vmap`` over instances.
+
+Three kinds of input, kept apart (STYLE §1):
+
+* :class:`Setup` — static choices that select code at trace time (model, mode, surface, gain
+  law, bound, switching law, filter, dt, horizon). Hashable; one compiled program per Setup.
+* :class:`Params` — the numbers a study sweeps or tunes (admittance, gains, δ bounds, filter
+  cut-offs). Differentiable; may vary per instance.
+* :class:`Instance` — what a Monte-Carlo draw varies that is not a gain (true and believed link
+  masses, force profile, sensor noise, initial posture, reference, PRNG key).
+
+``rollout(setup, params, instance)`` returns the SPEC §7 metrics (accumulated online in the scan
+carry) and, if ``setup.record_every > 0``, a decimated trajectory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vacjax import admittance as adm
+from vacjax import filters, forces
+from vacjax import metrics as met
+from vacjax import plant as plant_lib
+from vacjax import sliding
+
+
+def pytree_dataclass(cls):
+    """Frozen dataclass registered as a pytree (all fields are data)."""
+    cls = dataclasses.dataclass(frozen=True)(cls)
+    fields = [f.name for f in dataclasses.fields(cls)]
+    jax.tree_util.register_dataclass(cls, data_fields=fields, meta_fields=[])
+    cls.replace = lambda self, **kw: dataclasses.replace(self, **kw)
+    return cls
+
+
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """Static configuration: every field selects code or fixes a shape."""
+
+    model: str = "gen3_planar3"
+    mode: str = "leading"  # leading | following
+    surface: str = "proposed"
+    gain: str = "reachability"
+    bound: str = "corrected"
+    switching: str = "variable"
+    afc: bool = False
+    filter: str = "lowpass_psmf"
+    dt: float = 1e-3
+    n_steps: int = 8000
+    record_every: int = 0  # 0: no trajectory
+    transient_steps: int = 100
+    hf_cutoff: float = 50.0
+    vel_runaway: float = 5.0
+    qdot_runaway: float = 50.0
+    noisy: bool = False  # draw sensor noise (skipped entirely when False)
+    checkpoint_every: int = 0  # >0: jax.checkpoint over segments of this many steps (tuning)
+
+
+@pytree_dataclass
+class Params:
+    """Tunable numbers. Per-axis fields are (n,) in each axis' own units (SPEC §2)."""
+
+    M: jax.Array  # desired inertia, kg | kg·m²
+    f_n: jax.Array  # nominal force, N | N·m
+    xdot_max: jax.Array  # power-envelope speed, m/s | rad/s
+    xdot_min: jax.Array  # low-speed threshold
+    K_c: jax.Array  # base stiffness (following)
+    gamma: jax.Array  # stiffness growth with |f_h|
+    mu: jax.Array  # passivity margin (scalar)
+    eps: jax.Array  # ε of the passivity limit (scalar)
+    K: jax.Array  # constant sliding gain
+    phi: jax.Array  # constant boundary layer
+    lam: jax.Array  # variable-layer bandwidth
+    Lambda: jax.Array  # conventional-surface slope
+    Q: jax.Array  # acceleration-error gain
+    filter_fc: jax.Array  # low-pass cut-off, Hz (scalar)
+    psmf_R: jax.Array  # PSMF acceleration bound (scalar)
+    delta_H: jax.Array
+    delta_S: jax.Array
+    delta_G: jax.Array
+    delta: jax.Array
+    eta: jax.Array
+    delta_scale: jax.Array  # scalar
+    bound_f_max: jax.Array  # scalar, N
+    posture_kp: jax.Array  # scalar
+    posture_kd: jax.Array  # scalar
+    dls_threshold: jax.Array  # scalar
+    dls_damping: jax.Array  # scalar
+    torque_limit: jax.Array  # (nv,) N·m (0 disables saturation)
+
+
+@pytree_dataclass
+class Instance:
+    """One Monte-Carlo draw."""
+
+    true_scale: jax.Array  # (n_links,) true link mass / compiled mass
+    model_scale: jax.Array  # (n_links,) believed link mass / compiled mass
+    profile: forces.ForceProfile
+    force_scale: jax.Array  # scalar
+    ft_noise_std: jax.Array  # (n,)
+    ft_bias: jax.Array  # (n,)
+    acc_noise_std: jax.Array  # (n,)
+    q0: jax.Array  # (nv,) rad
+    ref_amplitude: jax.Array  # (n,)
+    ref_freq: jax.Array  # (n,) Hz
+    ref_phase: jax.Array  # (n,) rad
+    key: jax.Array  # PRNG key data (uint32[2])
+
+
+class SimState(NamedTuple):
+    qpos: jax.Array
+    qvel: jax.Array
+    qacc: jax.Array  # last step's joint acceleration (for the accelerometer)
+    x0: jax.Array  # task position at t = 0 (reference offset)
+    x_c: jax.Array  # admittance command
+    xdot_c: jax.Array
+    K_d: jax.Array  # current stiffness
+    xdot_s: jax.Array  # ∫ ẍ_s dt (proposed surface)
+    phi: jax.Array  # variable boundary layer φ(t)
+    filt_meas: filters.AccelFilterState
+    filt_s: filters.AccelFilterState
+    u_prev: jax.Array
+    V_prev: jax.Array
+    sigma_prev: jax.Array
+    outside_prev: jax.Array
+    acc: met.Accumulator
+    diverged: jax.Array
+    k: jax.Array  # step index
+
+
+def _plant(setup: Setup) -> plant_lib.Plant:
+    return plant_lib.load_plant(setup.model)
+
+
+def init_state(setup: Setup, params: Params, inst: Instance) -> SimState:
+    """State at t = 0: arm at rest at q0, admittance and surface integrators at the arm's state."""
+    p = _plant(setup)
+    dtype = p.dtype
+    qpos = inst.q0.astype(dtype)
+    qvel = jnp.zeros_like(qpos)
+    kin, _, _ = plant_lib.state_terms(p, qpos, qvel, jnp.stack([inst.true_scale]))
+    n = p.n
+    z = jnp.zeros((n,), dtype)
+    n_t = int(sum(p.spec.translational))
+    return SimState(
+        qpos=qpos,
+        qvel=qvel,
+        qacc=jnp.zeros_like(qpos),
+        x0=kin.x,
+        x_c=kin.x,
+        xdot_c=kin.xdot,
+        K_d=params.K_c.astype(dtype) if setup.mode == "following" else z,
+        xdot_s=kin.xdot,
+        phi=params.phi.astype(dtype),
+        filt_meas=filters.accel_filter_init(z),
+        filt_s=filters.accel_filter_init(z),
+        u_prev=z,
+        V_prev=jnp.zeros((), dtype),
+        sigma_prev=z,
+        outside_prev=jnp.zeros((), bool),
+        acc=met.init(n_t, dtype),
+        diverged=jnp.zeros((), bool),
+        k=jnp.zeros((), jnp.int32),
+    )
+
+
+def _select(mask, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(mask, x, y), a, b)
+
+
+def step(setup: Setup, params: Params, inst: Instance, state: SimState):
+    """One 1-kHz control step of the SMC-VAC loop (SPEC §3–5, eq. 30–52).
+
+    Returns (new state, record dict of this step's signals).
+    """
+    p = _plant(setup)
+    spec = p.spec
+    dt = setup.dt
+    dtype = p.dtype
+    trans = np.array(spec.translational)
+    t = state.k.astype(dtype) * dt
+    qpos, qvel = state.qpos, state.qvel
+    scales = jnp.stack([inst.true_scale, inst.model_scale]).astype(dtype)
+
+    # --- plant and controller model at the measured state (kinematics shared) -------------
+    kin, (dyn_true, dyn_hat), _ = plant_lib.state_terms(p, qpos, qvel, scales)
+    J = kin.J
+    k2 = plant_lib.dls_damping(J, params.dls_threshold, params.dls_damping)
+    td_true = plant_lib.task_dynamics(spec.dynamics, dyn_true, J, kin.Jdot_qdot, k2)
+    td_hat = plant_lib.task_dynamics(spec.dynamics, dyn_hat, J, kin.Jdot_qdot, k2)
+    x, xdot = kin.x, kin.xdot
+
+    # --- sensors: F/T (f_h + bias + noise), accelerometer (true ẍ + noise) -----------------
+    f_true = inst.force_scale * forces.evaluate(inst.profile, t).astype(dtype)
+    xdd_true_prev = J @ state.qacc + kin.Jdot_qdot
+    f_meas = f_true + inst.ft_bias
+    xdd_meas = xdd_true_prev
+    if setup.noisy:
+        key = jax.random.fold_in(jax.random.wrap_key_data(inst.key), state.k)
+        k_ft, k_acc = jax.random.split(key)
+        f_meas = f_meas + inst.ft_noise_std * jax.random.normal(k_ft, f_meas.shape, dtype)
+        xdd_meas = xdd_meas + inst.acc_noise_std * jax.random.normal(k_acc, x.shape, dtype)
+
+    # --- admittance (SPEC §3) ---------------------------------------------------------------
+    if setup.mode == "following":
+        ref = adm.sinusoid_reference(
+            t, state.x0, inst.ref_amplitude, inst.ref_freq, inst.ref_phase
+        )
+    else:
+        zero = jnp.zeros_like(x)
+        ref = adm.Reference(zero, zero, zero)
+    D = adm.variable_damping(xdot - ref.xdot, f_meas, params.f_n, params.xdot_max, params.xdot_min)
+    if setup.mode == "following":
+        K_d = adm.stiffness_update(
+            state.K_d, f_meas, D, state.x_c - ref.x, state.xdot_c - ref.xdot,
+            params.K_c, params.gamma, params.mu, params.eps, dt,
+        )
+        margin = adm.passivity_margin(
+            state.K_d, K_d, D, state.x_c - ref.x, state.xdot_c - ref.xdot, params.mu, dt
+        )
+    else:
+        K_d = jnp.zeros_like(x)
+        margin = jnp.zeros_like(x)
+    xdd_c = adm.admittance_acceleration(f_meas, params.M, D, K_d, state.x_c, state.xdot_c, ref)
+
+    # --- sliding surface, gain, switching (SPEC §4–5) ---------------------------------------
+    xdd_s = sliding.equivalent_acceleration(x, xdot, f_meas, params.M, D, K_d, ref)
+    surf = sliding.surface(
+        setup.surface, x=x, xdot=xdot, x_c=state.x_c, xdot_c=state.xdot_c, xddot_c=xdd_c,
+        xdot_s=state.xdot_s, xdd_s=xdd_s, Lambda=params.Lambda,
+    )
+    sigma = surf.sigma
+    if setup.gain == "constant":
+        K0 = params.K
+    else:
+        D_max = jnp.maximum(params.f_n / params.xdot_min, params.bound_f_max / params.xdot_max)
+        K_max = params.K_c + params.gamma * params.bound_f_max
+        K_max = K_max if setup.mode == "following" else jnp.zeros_like(K_max)
+        bound = sliding.xdd_s_bound(
+            setup.bound, xdd_s=xdd_s, xdot=xdot, x=x, f_h=f_meas, ref=ref, D_max=D_max,
+            K_max=K_max, M_min=params.M,
+        )
+        s = params.delta_scale
+        K0 = sliding.reachability_gain(
+            bound, s * params.delta_H, s * params.delta_S, s * params.delta_G,
+            s * params.delta, params.eta,
+        )
+    first = state.k == 0
+    if setup.switching == "variable":
+        phi = jnp.where(first, sliding.boundary_layer_init(K0, params.lam), state.phi)
+        K_eff = params.lam * phi  # eq. 50
+        phi_next = sliding.boundary_layer_step(phi, K0, params.lam, dt)
+    else:
+        phi = params.phi
+        K_eff = K0
+        phi_next = state.phi
+    s_sigma = sliding.switching(setup.switching, sigma, phi)
+
+    # --- acceleration feedback with filters (eq. 52) ----------------------------------------
+    if setup.afc:
+        fm0 = _select(first, filters.accel_filter_init(xdd_meas), state.filt_meas)
+        fs0 = _select(first, filters.accel_filter_init(xdd_s), state.filt_s)
+        filt_meas, xdd_meas_f = filters.accel_filter_step(
+            fm0, xdd_meas, params.filter_fc, params.psmf_R, dt, setup.filter
+        )
+        filt_s, xdd_s_f = filters.accel_filter_step(
+            fs0, xdd_s, params.filter_fc, params.psmf_R, dt, setup.filter
+        )
+        u_afc = -td_hat.H_w @ (params.Q * (xdd_meas_f - xdd_s_f))
+    else:
+        filt_meas, filt_s = state.filt_meas, state.filt_s
+        xdd_meas_f, xdd_s_f = xdd_meas, xdd_s
+        u_afc = jnp.zeros_like(x)
+
+    # --- control law (eq. 30 / 52) and joint torque -----------------------------------------
+    u = td_hat.H_w @ surf.a_ref + td_hat.SG_w - f_meas - K_eff * s_sigma + u_afc
+    tau_cmd = J.T @ u
+    if p.nv > p.n:  # redundant arm: dynamically consistent null-space posture torque
+        N_T = plant_lib.null_space_projector(dyn_hat, J, td_hat.H_w)
+        tau_cmd = tau_cmd + N_T @ (-params.posture_kp * (qpos - inst.q0) - params.posture_kd * qvel)
+    limit = params.torque_limit
+    tau = jnp.where(limit > 0, jnp.clip(tau_cmd, -limit, limit), tau_cmd)
+
+    # --- plant: human wrench at the handle (qfrc = Jᵀ f_h), semi-implicit Euler ------------
+    qacc = plant_lib.forward_dynamics(dyn_true, tau + J.T @ f_true)
+    qpos_n, qvel_n = plant_lib.euler(qpos, qvel, qacc, dt)
+    xdot_c_n = state.xdot_c + dt * xdd_c
+    x_c_n = state.x_c + dt * xdot_c_n
+    xdot_s_n = state.xdot_s + dt * xdd_s
+    xdd_true = J @ qacc + kin.Jdot_qdot
+
+    # --- divergence: NaN or runaway freezes the instance and flags it -----------------------
+    new = (qpos_n, qvel_n, qacc, x_c_n, xdot_c_n, K_d, xdot_s_n, phi_next, filt_meas, filt_s)
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(new)]))
+    runaway = (jnp.max(jnp.abs(qvel_n)) > setup.qdot_runaway) | (
+        jnp.max(jnp.abs(xdot)) > setup.vel_runaway
+    )
+    bad = ~finite | runaway | ~jnp.all(jnp.isfinite(u))
+    diverged = state.diverged | bad
+    old = (state.qpos, state.qvel, state.qacc, state.x_c, state.xdot_c, state.K_d,
+           state.xdot_s, state.phi, state.filt_meas, state.filt_s)
+    new = _select(diverged, old, new)
+
+    # --- metrics (SPEC §7), true plant --------------------------------------------------------
+    acc = state.acc
+    live = ~diverged
+    active = live & (state.k >= setup.transient_steps)
+    w = active.astype(dtype)
+    e = jnp.linalg.norm(jnp.where(trans, xdot - state.xdot_c, 0.0))
+    e = jnp.where(live, e, 0.0)
+    pos_e = jnp.linalg.norm(jnp.where(trans, x - state.x_c, 0.0))
+    ref_e = jnp.linalg.norm(jnp.where(trans, state.x_c - ref.x, 0.0))
+    residual = params.M * (xdd_true - ref.xddot) + D * (xdot - ref.xdot) + K_d * (x - ref.x) - f_true
+    res = jnp.linalg.norm(jnp.where(trans, residual, 0.0))
+    u_t = jnp.where(live, u[trans], 0.0)
+    b0, b1, b2, a1, a2 = met.highpass_coefficients(setup.hf_cutoff, dt)
+    z1, z2 = acc.hp_state[0], acc.hp_state[1]
+    hp = b0 * u_t + z1
+    hp_state = jnp.stack([b1 * u_t - a1 * hp + z2, b2 * u_t - a2 * hp])
+    in_layer = jnp.all(jnp.abs(sigma) <= phi)
+    V = 0.5 * sigma @ td_true.H_w @ sigma
+    Vdot = (V - state.V_prev) / dt
+    viol = state.outside_prev & (Vdot > -jnp.sum(params.eta * jnp.abs(state.sigma_prev)))
+    dH = td_hat.H_w - td_true.H_w
+    dSG = td_hat.SG_w - td_true.SG_w
+    K_req = jnp.abs(dH @ xdd_s + dSG) + params.eta
+    ratio = jnp.min(jnp.where(trans, K_eff / jnp.maximum(K_req, 1e-9), jnp.inf))
+    speed_over = jnp.max(jnp.where(trans, jnp.abs(xdot) - params.xdot_max, -jnp.inf))
+    saturated = jnp.any((limit > 0) & (jnp.abs(tau_cmd) >= limit))
+    lo, hi = p.jnt_range[:, 0], p.jnt_range[:, 1]
+    ranged = ~np.isnan(lo)
+    out_of_range = jnp.any(
+        jnp.where(ranged, (qpos < np.nan_to_num(lo)) | (qpos > np.nan_to_num(hi)), False)
+    )
+    passivity_bad = jnp.any(margin < -1e-6 * (1.0 + jnp.abs(params.mu * D * (state.xdot_c - ref.xdot) ** 2)))
+    after_first = (state.k > 0).astype(dtype)
+    acc = met.Accumulator(
+        count=acc.count + w,
+        sum_e2=acc.sum_e2 + w * e**2,
+        max_e=jnp.where(active, jnp.maximum(acc.max_e, e), acc.max_e),
+        hist=acc.hist.at[met.histogram_bin(e)].add(w),
+        sum_pos2=acc.sum_pos2 + w * pos_e**2,
+        sum_ref2=acc.sum_ref2 + w * ref_e**2,
+        sum_res2=acc.sum_res2 + w * res**2,
+        tv=acc.tv + w * after_first * jnp.sum(jnp.abs(u_t - state.u_prev[trans])),
+        hp_state=jnp.where(live, hp_state, acc.hp_state),
+        sum_hp2=acc.sum_hp2 + w * hp**2,
+        sum_u=acc.sum_u + w * u_t,
+        sum_u2=acc.sum_u2 + w * u_t**2,
+        reach_time=jnp.where((acc.reach_time < 0) & in_layer & live, t, acc.reach_time),
+        in_layer=acc.in_layer + w * in_layer,
+        outside=acc.outside + w * state.outside_prev,
+        violations=acc.violations + w * viol,
+        sum_conserv=acc.sum_conserv + w * jnp.where(active, ratio, 0.0),
+        overspeed=jnp.where(active, jnp.maximum(acc.overspeed, speed_over), acc.overspeed),
+        passivity=acc.passivity + w * passivity_bad,
+        torque_peak=jnp.where(
+            active, jnp.maximum(acc.torque_peak, jnp.max(jnp.abs(tau_cmd))), acc.torque_peak
+        ),
+        saturated=acc.saturated + w * saturated,
+        out_of_range=acc.out_of_range + w * out_of_range,
+        diverge_time=jnp.where(bad & ~state.diverged, t, acc.diverge_time),
+    )
+    (qpos_n, qvel_n, qacc, x_c_n, xdot_c_n, K_d_n, xdot_s_n, phi_n, filt_meas, filt_s) = new
+    new_state = SimState(
+        qpos=qpos_n, qvel=qvel_n, qacc=qacc, x0=state.x0, x_c=x_c_n, xdot_c=xdot_c_n,
+        K_d=K_d_n, xdot_s=xdot_s_n, phi=phi_n, filt_meas=filt_meas, filt_s=filt_s,
+        u_prev=jnp.where(live, u, state.u_prev), V_prev=V, sigma_prev=sigma,
+        outside_prev=~in_layer, acc=acc, diverged=diverged, k=state.k + 1,
+    )
+    record = {
+        "t": t, "q": qpos, "x": x, "xdot": xdot, "x_c": state.x_c, "xc_dot": state.xdot_c,
+        "xs_dot": state.xdot_s, "x_r": ref.x, "xr_dot": ref.xdot, "sigma": sigma, "u": u,
+        "tau": tau, "f_h": f_true, "f_meas": f_meas, "K": K_eff, "K0": K0, "phi": phi,
+        "D": D, "K_d": K_d, "xdd": xdd_true, "xdd_meas": xdd_meas, "xdd_meas_f": xdd_meas_f,
+        "xdd_s": xdd_s, "xdd_s_f": xdd_s_f, "manipulability": plant_lib.manipulability(J),
+        "diverged": diverged,
+    }
+    return new_state, record
+
+
+def _scan_steps(setup, params, inst, state, n_steps, record):
+    def body(s, _):
+        s, rec = step(setup, params, inst, s)
+        return s, (rec if record else None)
+
+    return jax.lax.scan(body, state, None, length=n_steps)
+
+
+def run(setup: Setup, params: Params, inst: Instance) -> tuple[dict, dict | None, SimState]:
+    """Simulate one instance: (metrics, decimated trajectory or None, final state). Pure;
+    jit/vmap/grad it freely (see :func:`rollout` for the compiled, batched entry point)."""
+    state = init_state(setup, params, inst)
+    dec = setup.record_every
+    if dec > 0:
+        n_outer, rem = divmod(setup.n_steps, dec)
+
+        def outer(s, _):
+            s, recs = _scan_steps(setup, params, inst, s, dec, True)
+            return s, jax.tree.map(lambda a: a[0], recs)
+
+        state, traj = jax.lax.scan(outer, state, None, length=n_outer)
+        if rem:
+            state, _ = _scan_steps(setup, params, inst, state, rem, False)
+    elif setup.checkpoint_every > 0:
+        seg = setup.checkpoint_every
+        n_outer, rem = divmod(setup.n_steps, seg)
+
+        @jax.checkpoint
+        def segment(s):
+            s, _ = _scan_steps(setup, params, inst, s, seg, False)
+            return s
+
+        state, _ = jax.lax.scan(lambda s, _: (segment(s), None), state, None, length=n_outer)
+        if rem:
+            state, _ = _scan_steps(setup, params, inst, state, rem, False)
+        traj = None
+    else:
+        state, _ = _scan_steps(setup, params, inst, state, setup.n_steps, False)
+        traj = None
+    out = met.finalize(state.acc, state.diverged, setup.dt)
+    return out, traj, state
+
+
+def batch_axes(tree: Any, batched: set[str]) -> Any:
+    """An ``in_axes`` pytree for a Params/Instance: 0 for the named fields, None elsewhere."""
+    return type(tree)(
+        **{
+            f.name: jax.tree.map(lambda _: 0 if f.name in batched else None, getattr(tree, f.name))
+            for f in dataclasses.fields(tree)
+        }
+    )
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled(setup: Setup, params_axes_key, inst_axes_key):
+    params_axes, inst_axes = params_axes_key.value, inst_axes_key.value
+
+    def one(params, inst):
+        metrics, traj, _ = run(setup, params, inst)
+        return metrics, traj
+
+    if params_axes is None and inst_axes is None:
+        return jax.jit(one)
+    return jax.jit(jax.vmap(one, in_axes=(params_axes, inst_axes)))
+
+
+class _Key:
+    """Hashable wrapper of an in_axes pytree (by its flattened structure and leaves)."""
+
+    def __init__(self, value):
+        self.value = value
+        leaves, treedef = jax.tree.flatten(value, is_leaf=lambda x: x is None)
+        self._h = (treedef, tuple(leaves))
+
+    def __hash__(self):
+        return hash(self._h)
+
+    def __eq__(self, other):
+        return self._h == other._h
+
+
+def rollout(
+    setup: Setup,
+    params: Params,
+    inst: Instance,
+    params_axes: Any = None,
+    inst_axes: Any = None,
+):
+    """Compiled rollout. With ``params_axes``/``inst_axes`` (``in_axes`` pytrees, see
+    :func:`batch_axes`) it is vmapped over the leading axis of the batched fields. The compiled
+    program is cached per (setup, axes) so repeated calls never retrace."""
+    fn = _compiled(setup, _Key(params_axes), _Key(inst_axes))
+    return fn(params, inst)

@@ -1,0 +1,129 @@
+"""Sliding surfaces, sliding gains and switching laws (SPEC §4–5; paper Section 3).
+
+The choice of surface, gain law, bound and switching law is static (a Python string fixed at
+trace time); the numbers they use are traced and differentiable.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from vacjax.admittance import Reference
+
+
+class Surface(NamedTuple):
+    """σ: (n,) sliding variable; a_ref: (n,) reference acceleration the equivalent control
+    imposes (ẍ_s for the proposed surface); xdd_s: ẍ_s of eq. 25/A7 (the equivalent acceleration,
+    defined for every surface because the reachability bound and AFC use it)."""
+
+    sigma: jax.Array
+    a_ref: jax.Array
+    xdd_s: jax.Array
+
+
+def equivalent_acceleration(
+    x: jax.Array, xdot: jax.Array, f_h: jax.Array, M: jax.Array, D: jax.Array, K: jax.Array,
+    ref: Reference,
+) -> jax.Array:
+    """ẍ_s = ẍ_r − M_d⁻¹D_d(ẋ − ẋ_r) − M_d⁻¹K_d(x − x_r) + M_d⁻¹ f_h on the **actual** state
+    (eq. 25, A7)."""
+    return ref.xddot + (f_h - D * (xdot - ref.xdot) - K * (x - ref.x)) / M
+
+
+def surface(
+    kind: str,
+    *,
+    x: jax.Array,
+    xdot: jax.Array,
+    x_c: jax.Array,
+    xdot_c: jax.Array,
+    xddot_c: jax.Array,
+    xdot_s: jax.Array,
+    xdd_s: jax.Array,
+    Lambda: jax.Array,
+) -> Surface:
+    """The three surfaces of SPEC §4.
+
+    * ``conventional`` (eq. 9): σ = (ẋ − ẋ_c) + Λ(x − x_c); a_ref = ẍ_c − Λ(ẋ − ẋ_c).
+    * ``velocity`` (eq. 11): σ = ẋ − ẋ_c; a_ref = ẍ_c.
+    * ``proposed`` (eq. 26): σ = ẋ − ẋ_s, ẋ_s = ∫ẍ_s dt; a_ref = ẍ_s.
+    """
+    if kind == "conventional":
+        return Surface((xdot - xdot_c) + Lambda * (x - x_c), xddot_c - Lambda * (xdot - xdot_c), xdd_s)
+    if kind == "velocity":
+        return Surface(xdot - xdot_c, xddot_c, xdd_s)
+    if kind == "proposed":
+        return Surface(xdot - xdot_s, xdd_s, xdd_s)
+    raise ValueError(f"controller.surface = {kind!r}: expected conventional|velocity|proposed")
+
+
+def xdd_s_bound(
+    kind: str,
+    *,
+    xdd_s: jax.Array,
+    xdot: jax.Array,
+    x: jax.Array,
+    f_h: jax.Array,
+    ref: Reference,
+    D_max: jax.Array,
+    K_max: jax.Array,
+    M_min: jax.Array,
+) -> jax.Array:
+    """Per-axis bound b_i ≥ |ẍ_s,i| used by the reachability gain (eq. 31–32).
+
+    Per-axis reading (every gain is a vector, SPEC §2): with diagonal M, D, K the i-th component
+    of eq. A7 is bounded term by term.
+
+    * ``measured``: |ẍ_s,i| itself.
+    * ``paper`` (eq. 32 as printed): D_max/M_min |ẋ − ẋ_r| + K_max/M_min |x − x_r| — it drops the
+      f_h and ẍ_r terms because eq. 44 flips an inequality, so it is *not* a bound in general.
+    * ``corrected`` (triangle inequality): |ẍ_r| + D_max/M_min |ẋ − ẋ_r| + K_max/M_min |x − x_r|
+      + |f_h|/M_min.
+    """
+    if kind == "measured":
+        return jnp.abs(xdd_s)
+    paper = D_max / M_min * jnp.abs(xdot - ref.xdot) + K_max / M_min * jnp.abs(x - ref.x)
+    if kind == "paper":
+        return paper
+    if kind == "corrected":
+        return jnp.abs(ref.xddot) + paper + jnp.abs(f_h) / M_min
+    raise ValueError(f"controller.bound = {kind!r}: expected measured|paper|corrected")
+
+
+def reachability_gain(
+    bound: jax.Array, delta_H: jax.Array, delta_S: jax.Array, delta_G: jax.Array,
+    delta: jax.Array, eta: jax.Array,
+) -> jax.Array:
+    """K⁰ = δ_H b + δ_S + δ_G + δ + η per axis (eq. 31, b the bound on |ẍ_s|)."""
+    return delta_H * bound + delta_S + delta_G + delta + eta
+
+
+def saturation(z: jax.Array) -> jax.Array:
+    """sat(z) of eq. 47."""
+    return jnp.clip(z, -1.0, 1.0)
+
+
+def switching(kind: str, sigma: jax.Array, phi: jax.Array) -> jax.Array:
+    """s(σ): ``sign``; ``saturation`` and ``variable`` both sat(σ/φ) (eq. 47), with φ constant or
+    the variable layer's φ(t)."""
+    if kind == "sign":
+        return jnp.sign(sigma)
+    if kind in ("saturation", "variable"):
+        return saturation(sigma / phi)
+    raise ValueError(f"controller.switching = {kind!r}: expected sign|saturation|variable")
+
+
+def boundary_layer_init(K0: jax.Array, lam: jax.Array) -> jax.Array:
+    """φ(0) = K⁰(0)/λ (eq. 48's initial condition, Slotine & Li §7.2)."""
+    return K0 / lam
+
+
+def boundary_layer_step(phi: jax.Array, K0: jax.Array, lam: jax.Array, dt: float) -> jax.Array:
+    """One step of φ̇ + λφ = K⁰ (eq. 48), discretised exactly for K⁰ held over the step
+    (zero-order hold): φ⁺ = e^{−λΔt} φ + (1 − e^{−λΔt}) K⁰/λ. Stable for any λΔt, and K = λφ
+    (eq. 50) is the first-order low-pass of K⁰ at λ (eq. 51)."""
+    a = jnp.exp(-lam * dt)
+    return a * phi + (1.0 - a) * K0 / lam
