@@ -1,0 +1,30 @@
+"""vacjax — batched JAX/MuJoCo-MJX simulation of sliding-mode variable admittance control.
+
+Quickstart::
+
+    import vacjax
+    cfg = vacjax.load_config("paper-fig8-leading")
+    setup, params, instance = vacjax.from_config(cfg, record_every=10)
+    metrics, trajectory = vacjax.simulate_batch(setup, params, instance)
+"""
+
+import contextlib as _contextlib
+import io as _io
+
+# mujoco.mjx prints "Failed to import warp" on stdout when its optional GPU backend is absent;
+# keep the CLI's output clean.
+with _contextlib.redirect_stdout(_io.StringIO()):
+    from mujoco import mjx as _mjx  # noqa: F401
+
+__version__ = "0.1.0"
+
+from vacjax.config import Config, ConfigError, load as load_config  # noqa: E402
+from vacjax.assemble import from_config  # noqa: E402
+from vacjax.rollout import Instance, Params, Setup, all_batched, batch_axes  # noqa: E402
+from vacjax.rollout import rollout as simulate_batch, run  # noqa: E402
+from vacjax.metrics import METRIC_NAMES  # noqa: E402
+
+__all__ = [
+    "Config", "ConfigError", "load_config", "from_config", "Instance", "Params", "Setup",
+    "all_batched", "batch_axes", "simulate_batch", "run", "METRIC_NAMES",
+]

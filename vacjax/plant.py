@@ -77,8 +77,10 @@ class Plant:
 def _load_plant(name: str, x64: bool) -> Plant:
     spec = _models.MODEL_SPECS[name]
     mj = _models.load_mj_model(name)
-    mx = mjx.put_model(mj)
-    d0 = mjx.make_data(mx)
+    # Concrete arrays even when first called while tracing (they are cached across traces).
+    with jax.ensure_compile_time_eval():
+        mx = mjx.put_model(mj)
+        d0 = mjx.make_data(mx)
     site_id = int(mj.site("handle").id)
     jnt_range = np.full((mj.nv, 2), np.nan)
     for j in range(mj.njnt):

@@ -438,6 +438,11 @@ def batch_axes(tree: Any, batched: set[str]) -> Any:
     )
 
 
+def all_batched(tree: Any) -> Any:
+    """``in_axes`` of a pytree whose every field has a leading batch axis."""
+    return batch_axes(tree, {f.name for f in dataclasses.fields(tree)})
+
+
 @functools.lru_cache(maxsize=64)
 def _compiled(setup: Setup, params_axes_key, inst_axes_key):
     params_axes, inst_axes = params_axes_key.value, inst_axes_key.value

@@ -1,0 +1,58 @@
+"""Provenance (versions, device) and the persistent compilation cache, shared by every command."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import os
+import pathlib
+import platform
+
+PACKAGES = ("vacjax", "jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "optax", "xarray", "zarr")
+
+
+def versions() -> dict[str, str]:
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    out["python"] = platform.python_version()
+    return out
+
+
+def device() -> str:
+    import jax
+
+    d = jax.devices()[0]
+    kind = getattr(d, "device_kind", d.platform)
+    return f"{d.platform}:{kind} x{jax.device_count()}"
+
+
+def provenance() -> dict[str, object]:
+    return {"versions": versions(), "device": device(), "host": platform.node()}
+
+
+def default_cache_dir() -> pathlib.Path:
+    base = os.environ.get("XDG_CACHE_HOME", str(pathlib.Path.home() / ".cache"))
+    return pathlib.Path(os.environ.get("VACJAX_CACHE_DIR", pathlib.Path(base) / "vacjax" / "jax"))
+
+
+def enable_compilation_cache(path: str | os.PathLike | None = None) -> pathlib.Path:
+    """Turn on JAX's persistent compilation cache (every compile is stored, however quick), so
+    repeated CLI runs and CI reuse compiled rollouts."""
+    import jax
+
+    cache = pathlib.Path(path) if path else default_cache_dir()
+    cache.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return cache
+
+
+def quiet_mujoco_warnings() -> None:
+    """mujoco.mjx prints 'Failed to import warp' when the optional GPU backend is absent."""
+    import logging
+
+    logging.getLogger("absl").setLevel(logging.ERROR)
