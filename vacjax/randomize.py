@@ -160,7 +160,7 @@ def draw(cfg: Config, dist: Mapping[str, Any], key: jax.Array) -> Instance:
     elif d["force"] == "random":
         profile = forces.random_profile(
             k_force, base.ft_noise_std.shape[0], duration=cfg["sim.duration"],
-            axes=(cfg["force.axis"],), amplitude=d["force_amplitude"],
+            axes=cfg["force.axes"] or (cfg["force.axis"],), amplitude=d["force_amplitude"],
             max_slope=d["force_max_slope"], bandwidth_hz=d["force_bandwidth_hz"],
         )
     profile = jax.tree.map(lambda a: a.astype(dtype), profile)

@@ -132,6 +132,7 @@ class SimState(NamedTuple):
     acc: met.Accumulator
     diverged: jax.Array
     k: jax.Array  # step index
+    R0: Any = None  # (3, 3) handle orientation at t = 0: reference of the spatial arm's rotational rows
 
 
 def _plant(setup: Setup) -> plant_lib.Plant:
@@ -145,6 +146,8 @@ def init_state(setup: Setup, params: Params, inst: Instance) -> SimState:
     qpos = inst.q0.astype(dtype)
     qvel = jnp.zeros_like(qpos)
     kin, _, _ = plant_lib.state_terms(p, qpos, qvel, jnp.stack([inst.true_scale]))
+    if p.n >= 6:  # spatial arm: orientation error from the initial orientation (plant.task_position)
+        kin, _, _ = plant_lib.state_terms(p, qpos, qvel, jnp.stack([inst.true_scale]), kin.R)
     n = p.n
     z = jnp.zeros((n,), dtype)
     n_t = int(sum(p.spec.translational))
@@ -167,6 +170,7 @@ def init_state(setup: Setup, params: Params, inst: Instance) -> SimState:
         acc=met.init(n_t, dtype),
         diverged=jnp.zeros((), bool),
         k=jnp.zeros((), jnp.int32),
+        R0=kin.R if p.n >= 6 else None,
     )
 
 
@@ -189,7 +193,7 @@ def step(setup: Setup, params: Params, inst: Instance, state: SimState):
     scales = jnp.stack([inst.true_scale, inst.model_scale]).astype(dtype)
 
     # --- plant and controller model at the measured state (kinematics shared) -------------
-    kin, (dyn_true, dyn_hat), _ = plant_lib.state_terms(p, qpos, qvel, scales)
+    kin, (dyn_true, dyn_hat), _ = plant_lib.state_terms(p, qpos, qvel, scales, state.R0)
     J = kin.J
     k2 = plant_lib.dls_damping(J, params.dls_threshold, params.dls_damping)
     td_true = plant_lib.task_dynamics(spec.dynamics, dyn_true, J, kin.Jdot_qdot, k2)
@@ -282,8 +286,12 @@ def step(setup: Setup, params: Params, inst: Instance, state: SimState):
     u = td_hat.H_w @ surf.a_ref + td_hat.SG_w - f_meas - K_eff * s_sigma + u_afc
     tau_cmd = J.T @ u
     if p.nv > p.n:  # redundant arm: dynamically consistent null-space posture torque
+        # Jᵀ(μ̂ + p̂) compensates only the task-consistent part Jᵀ J̄ᵀ b̂ of C q̇ + G; adding Nᵀ b̂
+        # makes the total bias compensation b̂ (gravity included), so the self-motion sees only
+        # the posture torque. Nᵀ τ₀ never accelerates the task (J H⁻¹ Nᵀ = 0, Khatib 1987).
         N_T = plant_lib.null_space_projector(dyn_hat, J, td_hat.H_w)
-        tau_cmd = tau_cmd + N_T @ (-params.posture_kp * (qpos - inst.q0) - params.posture_kd * qvel)
+        tau_0 = dyn_hat.bias - params.posture_kp * (qpos - inst.q0) - params.posture_kd * qvel
+        tau_cmd = tau_cmd + N_T @ tau_0
     limit = params.torque_limit
     tau = jnp.where(limit > 0, jnp.clip(tau_cmd, -limit, limit), tau_cmd)
 
@@ -338,7 +346,10 @@ def step(setup: Setup, params: Params, inst: Instance, state: SimState):
     out_of_range = jnp.any(
         jnp.where(ranged, (qpos < np.nan_to_num(lo)) | (qpos > np.nan_to_num(hi)), False)
     )
-    passivity_bad = jnp.any(margin < -1e-6 * (1.0 + jnp.abs(params.mu * D * (state.xdot_c - ref.xdot) ** 2)))
+    # K̇ = (K_k − K_{k−1})/Δt loses ~eps·|K|/Δt to rounding; don't count that as a violation
+    x_tilde = state.x_c - ref.x
+    slack = 2.0 * jnp.finfo(dtype).eps * (jnp.abs(K_d) + jnp.abs(state.K_d)) / dt * x_tilde**2
+    passivity_bad = jnp.any(margin < -slack - 1e-12)
     after_first = (state.k > 0).astype(dtype)
     acc = met.Accumulator(
         count=acc.count + w,
@@ -372,12 +383,13 @@ def step(setup: Setup, params: Params, inst: Instance, state: SimState):
         qpos=qpos_n, qvel=qvel_n, qacc=qacc, x0=state.x0, x_c=x_c_n, xdot_c=xdot_c_n,
         K_d=K_d_n, xdot_s=xdot_s_n, phi=phi_n, filt_meas=filt_meas, filt_s=filt_s,
         u_prev=jnp.where(live, u, state.u_prev), V_prev=V, sigma_prev=sigma,
-        outside_prev=~in_layer, acc=acc, diverged=diverged, k=state.k + 1,
+        outside_prev=~in_layer, acc=acc, diverged=diverged, k=state.k + 1, R0=state.R0,
     )
     record = {
         "t": t, "q": qpos, "x": x, "xdot": xdot, "x_c": state.x_c, "xc_dot": state.xdot_c,
         "xs_dot": state.xdot_s, "x_r": ref.x, "xr_dot": ref.xdot, "sigma": sigma, "u": u,
-        "tau": tau, "f_h": f_true, "f_meas": f_meas, "K": K_eff, "K0": K0, "phi": phi,
+        "tau": tau, "tau_cmd": tau_cmd, "f_h": f_true, "f_meas": f_meas, "K": K_eff, "K0": K0,
+        "phi": phi,
         "D": D, "K_d": K_d, "xdd": xdd_true, "xdd_meas": xdd_meas, "xdd_meas_f": xdd_meas_f,
         "xdd_s": xdd_s, "xdd_s_f": xdd_s_f, "manipulability": plant_lib.manipulability(J),
         "diverged": diverged,

@@ -1,0 +1,52 @@
+"""Shared, session-scoped compiled rollouts: each distinct Setup costs a 5–20 s compile on the CI
+CPU, so tests reuse a handful of runs instead of compiling their own."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+import vacjax  # noqa: F401  (quiet mjx import)
+from vacjax import assemble, config, provenance, rollout
+
+if os.environ.get("VACJAX_TEST_CACHE", "1") != "0":
+    provenance.enable_compilation_cache()
+
+
+def run_config(cfg, record_every=1):
+    setup, params, inst = assemble.from_config(cfg, record_every=record_every)
+    metrics, traj = rollout.rollout(setup, params, inst)
+    metrics = {k: float(v) for k, v in metrics.items()}
+    traj = {k: np.asarray(v) for k, v in traj.items()} if traj is not None else None
+    return cfg, metrics, traj
+
+
+@pytest.fixture(scope="session")
+def push_exact():
+    """The paper's push (Fig. 5a) on gen3_planar3 with the exact model, no noise, proposed
+    surface and a saturation layer φ = 0.1 — the reference closed loop."""
+    cfg = config.load(
+        "paper-fig5-proposed",
+        overrides={
+            "plant.mass_error_scale": 0.0,
+            "controller.bound": "corrected",
+            "sim.duration": 7.0,
+        },
+    )
+    return run_config(cfg, record_every=5)
+
+
+@pytest.fixture(scope="session")
+def variable_layer():
+    """Fig. 7's variable boundary layer under the large mass error (2 s)."""
+    cfg = config.load("paper-fig7", overrides={"sim.duration": 3.2, "controller.bound": "corrected"})
+    return run_config(cfg, record_every=1)
+
+
+@pytest.fixture(scope="session")
+def following():
+    """Human-following with variable stiffness and AFC (Fig. 8c), 3 s."""
+    cfg = config.load("paper-fig8-following", overrides={"sim.duration": 3.0})
+    return run_config(cfg, record_every=2)
