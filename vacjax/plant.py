@@ -24,10 +24,12 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from mujoco import mjx
-from mujoco.mjx._src import support as mjx_support
+from mujoco.mjx._src import math as mjx_math
 
+from vacjax import linalg
 from vacjax import models as _models
 from vacjax.models import ModelSpec
 
@@ -50,6 +52,8 @@ class Plant:
     torque_limits: np.ndarray  # (nv,) N·m
     jnt_range: np.ndarray  # (nv, 2) rad, NaN where unlimited in the real arm
     dtype: jnp.dtype
+    body_dof_mask: np.ndarray  # (nbody, nv) 1 where dof j moves body b (ancestor-or-self)
+    site_root: int  # root body of the handle's subtree (frame point of cdof)
 
     @property
     def nv(self) -> int:
@@ -64,9 +68,15 @@ class Plant:
         return len(self.link_bodies)
 
     def body_scale(self, link_scale: jax.Array) -> jax.Array:
-        """(n_links,) link mass scales → (nbody,) scales (1 for bodies that do not move)."""
-        ones = jnp.ones((self.mjx_model.nbody,), dtype=link_scale.dtype)
-        return ones.at[self.link_bodies].set(link_scale)
+        """(..., n_links) link mass scales → (..., nbody) scales (1 for bodies that do not move).
+        Built from static slices (no scatter: scatters are slow on XLA:CPU)."""
+        one = jnp.ones(link_scale.shape[:-1] + (1,), dtype=link_scale.dtype)
+        where = {int(b): i for i, b in enumerate(self.link_bodies)}
+        cols = [
+            link_scale[..., where[b] : where[b] + 1] if b in where else one
+            for b in range(self.mjx_model.nbody)
+        ]
+        return jnp.concatenate(cols, axis=-1)
 
     def mass_scale(self, masses: jax.Array) -> jax.Array:
         """Link masses (kg) → scales relative to the compiled model."""
@@ -87,6 +97,17 @@ def _load_plant(name: str, x64: bool) -> Plant:
         lo, hi = mj.jnt_range[j]
         if hi > lo:
             jnt_range[mj.jnt_dofadr[j]] = (lo, hi)
+    if np.any(mj.jnt_type != mujoco.mjtJoint.mjJNT_HINGE):
+        raise ValueError(f"model {name!r}: vacjax's arms have hinge joints only")
+    ancestors = np.zeros((mj.nbody, mj.nbody), bool)  # ancestors[b, a]: a is b or above it
+    for b in range(mj.nbody):
+        a = b
+        while True:
+            ancestors[b, a] = True
+            if a == 0:
+                break
+            a = mj.body_parentid[a]
+    body_dof_mask = ancestors[:, mj.dof_bodyid].astype(np.float64)
     return Plant(
         spec=spec,
         mjx_model=mx,
@@ -98,6 +119,8 @@ def _load_plant(name: str, x64: bool) -> Plant:
         torque_limits=_models.torque_limits(name),
         jnt_range=jnt_range,
         dtype=jnp.float64 if x64 else jnp.float32,
+        body_dof_mask=body_dof_mask,
+        site_root=int(mj.body_rootid[mj.site_bodyid[site_id]]),
     )
 
 
@@ -118,7 +141,8 @@ class Kinematics(NamedTuple):
     """Mass-independent task-space kinematics of the handle at one state.
 
     x: (n,) task position (m; rad for rotational rows — ψ = yaw for the planar arm; for the
-       spatial arm the rotational rows hold the rotation vector of the handle orientation).
+       spatial arm the rotational rows hold the orientation error log(R R_refᵀ), see
+       :func:`task_position`).
     xdot: (n,) task velocity J q̇.
     J: (n, nv) task Jacobian (rows of jacp; jacr).
     Jdot_qdot: (n,) J̇ q̇.
@@ -151,8 +175,33 @@ def _rotation_vector(R: jax.Array) -> jax.Array:
     return factor * w
 
 
-def task_position(spec: ModelSpec, pos: jax.Array, R: jax.Array) -> jax.Array:
-    """Task coordinates from the handle's position and orientation."""
+def log_rate_matrix(e: jax.Array) -> jax.Array:
+    """J_l(e)⁻¹ (3, 3): ė = J_l(e)⁻¹ ω for e = log(R R_refᵀ) and ω the world angular velocity
+    (left Jacobian of SO(3), Barfoot 2017 eq. 7.77). J_l⁻¹ = I − ½[e]× + (1/θ² − (1 + cos θ) /
+    (2 θ sin θ))[e]×², θ = |e| (series below 1e-4 rad)."""
+    theta2 = jnp.sum(e * e)
+    theta = safe_sqrt(theta2)
+    small = theta < 1e-4
+    ts = jnp.where(small, 1.0, theta)
+    c = jnp.where(small, 1.0 / 12.0, 1.0 / ts**2 - (1.0 + jnp.cos(ts)) / (2.0 * ts * jnp.sin(ts)))
+    E = jnp.array([[0.0, -e[2], e[1]], [e[2], 0.0, -e[0]], [-e[1], e[0], 0.0]], dtype=e.dtype)
+    return jnp.eye(3, dtype=e.dtype) - 0.5 * E + c * (E @ E)
+
+
+def task_position(
+    spec: ModelSpec, pos: jax.Array, R: jax.Array, R_ref: jax.Array | None = None
+) -> jax.Array:
+    """Task coordinates from the handle's position (m) and orientation R (3, 3).
+
+    Planar arm (n < 6): the rz row is the yaw ψ = atan2(R₁₀, R₀₀). Spatial arm: the rotational
+    rows are the world-frame orientation error e = log(R R_refᵀ) (rotation vector, rad) from
+    ``R_ref`` (the handle orientation at t = 0 in the closed loop; identity when None). The
+    velocity rows are the angular velocity ω (jacr), and ė = J_l(e)⁻¹ ω = ω + ½ e × ω + O(|e|²|ω|)
+    (see :func:`log_rate_matrix`), so e is ∫ω dt to a relative error ≤ |e|/2: a meaningful
+    chart for the admittance's x − x_c while |e| stays small (≤ 0.1 rad → ≤ 5 %).
+    """
+    if R_ref is not None and spec.n >= 6:
+        R = R @ R_ref.T
     rot = _rotation_vector(R)
     parts = []
     for a in spec.axes:
@@ -166,7 +215,8 @@ def task_position(spec: ModelSpec, pos: jax.Array, R: jax.Array) -> jax.Array:
 
 
 def state_terms(
-    plant: Plant, qpos: jax.Array, qvel: jax.Array, link_scales: jax.Array
+    plant: Plant, qpos: jax.Array, qvel: jax.Array, link_scales: jax.Array,
+    R_ref: jax.Array | None = None,
 ) -> tuple[Kinematics, tuple[JointDynamics, ...], mjx.Data]:
     """Everything a control step needs at (q, q̇), for several mass hypotheses at once.
 
@@ -174,6 +224,8 @@ def state_terms(
       qpos, qvel: (nv,) joint angles (rad) and rates (rad/s).
       link_scales: (k, n_links) link-mass scales relative to the compiled model — row 0 is the
         true plant, row 1 the controller's believed model, etc.
+      R_ref: (3, 3) reference orientation of the spatial arm's rotational rows
+        (:func:`task_position`); ignored by the planar models.
 
     Returns:
       (kinematics, one JointDynamics per row of link_scales, the MJX data after kinematics).
@@ -183,30 +235,65 @@ def state_terms(
     d = mjx.kinematics(m, d)
     d = mjx.com_pos(m, d)
     d = mjx.com_vel(m, d)
+    dtype = d.cdof.dtype
+    mask = jnp.asarray(plant.body_dof_mask, dtype)  # (nbody, nv)
+    cdof, cdof_dot, cvel = d.cdof, d.cdof_dot, d.cvel  # (nv, 6), (nv, 6), (nbody, 6)
 
+    # --- handle Jacobian and J̇q̇ (as mjx.jac / jac_dot, with the dof mask built once) ------
     point = d.site_xpos[plant.site_id]
-    jacp, jacr = mjx.jac(m, d, point, plant.site_body)
-    jdp, jdr = mjx_support.jac_dot(m, d, point, plant.site_body)
+    offset = point - d.subtree_com[plant.site_root]
+    site_mask = mask[plant.site_body][:, None]
+    jacp = (cdof[:, 3:] + jnp.cross(cdof[:, :3], offset)) * site_mask  # (nv, 3)
+    jacr = cdof[:, :3] * site_mask
+    cv = cvel[plant.site_body]
+    pvel_lin = cv[3:] - jnp.cross(offset, cv[:3])
+    jdp = (cdof_dot[:, 3:] + jnp.cross(cdof_dot[:, :3], offset) + jnp.cross(cdof[:, :3], pvel_lin)) * site_mask
+    jdr = cdof_dot[:, :3] * site_mask
     full = jnp.concatenate([jacp.T, jacr.T], axis=0)  # (6, nv)
     full_dot = jnp.concatenate([jdp.T, jdr.T], axis=0)
-    rows = np.array(plant.spec.rows)
-    J = full[rows]
-    Jdot_qdot = full_dot[rows] @ qvel
+    J = jnp.stack([full[r] for r in plant.spec.rows])  # static rows: slices, not a gather
+    Jdot_qdot = jnp.stack([full_dot[r] for r in plant.spec.rows]) @ qvel
     R = d.site_xmat[plant.site_id].reshape(3, 3)
-    x = task_position(plant.spec, point, R)
+    x = task_position(plant.spec, point, R, R_ref)
     kin = Kinematics(x=x, xdot=J @ qvel, J=J, Jdot_qdot=Jdot_qdot, R=R)
 
-    cinert = d._impl.cinert
-
-    def dynamics(link_scale):
-        scale = plant.body_scale(link_scale)
-        dd = d.tree_replace({"_impl.cinert": cinert * scale[:, None]})
-        dd = mjx.crb(m, dd)
-        dd = mjx.rne(m, dd)
-        return JointDynamics(H=mjx.full_m(m, dd), bias=dd.qfrc_bias)
-
-    dyns = tuple(dynamics(link_scales[i]) for i in range(link_scales.shape[0]))
+    # --- H(q) and C q̇ + G, decomposed per body (linear in each body's spatial inertia) -------
+    # M = Σ_b s_b M_b with M_b[i, j] = mask[b,i] mask[b,j] cdof_i·(I_b cdof_j)   (CRBA)
+    # bias = Σ_b s_b G_b with G_b[j] = mask[b,j] cdof_j·(I_b a_b + v_b ×* I_b v_b)  (RNEA)
+    # a_b (bias acceleration incl. gravity) and v_b do not depend on mass, so the mass-
+    # independent per-body terms are built once and every mass hypothesis is a weighted sum.
+    cinert = d._impl.cinert  # (nbody, 10) at the compiled masses
+    IC = _inert_mul(cinert, jnp.broadcast_to(cdof, (cinert.shape[0],) + cdof.shape))
+    M_body = jnp.einsum("ia,bja->bij", cdof, IC) * mask[:, :, None] * mask[:, None, :]
+    if m.opt.disableflags & mjx.DisableBit.GRAVITY:
+        base = jnp.zeros((6,), dtype)
+    else:
+        base = jnp.concatenate([jnp.zeros((3,), dtype), -jnp.asarray(m.opt.gravity, dtype)])
+    cacc = base + mask @ (cdof_dot * qvel[:, None])  # (nbody, 6)
+    Ia = _inert_mul(cinert, cacc[:, None])[:, 0]
+    Iv = _inert_mul(cinert, cvel[:, None])[:, 0]
+    frc = Ia + jax.vmap(mjx_math.motion_cross_force)(cvel, Iv)
+    G_body = mask * (frc @ cdof.T)  # (nbody, nv)
+    scale = plant.body_scale(link_scales)  # (k, nbody)
+    H = jnp.einsum("kb,bij->kij", scale, M_body) + jnp.diag(jnp.asarray(m.dof_armature, dtype))
+    bias = scale @ G_body
+    dyns = tuple(JointDynamics(H=H[i], bias=bias[i]) for i in range(link_scales.shape[0]))
     return kin, dyns, d
+
+
+def _inert_mul(cinert: jax.Array, v: jax.Array) -> jax.Array:
+    """Spatial inertia (nbody, 10) times motions (nbody, k, 6) → forces (nbody, k, 6)
+    (MJX's ``math.inert_mul``, batched)."""
+    c = [cinert[:, i] for i in range(6)]  # static columns: no gather
+    inr = jnp.stack(
+        [jnp.stack([c[0], c[3], c[4]], -1), jnp.stack([c[3], c[1], c[5]], -1),
+         jnp.stack([c[4], c[5], c[2]], -1)], -2
+    )  # (nbody, 3, 3), cinert's inertia order
+    pos = cinert[:, None, 6:9]
+    mass = cinert[:, None, 9:10]
+    ang = jnp.einsum("bxy,bky->bkx", inr, v[..., :3]) + jnp.cross(pos, v[..., 3:])
+    lin = mass * v[..., 3:] - jnp.cross(pos, v[..., :3])
+    return jnp.concatenate([ang, lin], axis=-1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -224,20 +311,20 @@ def dls_damping(J: jax.Array, threshold: float, k0: float) -> jax.Array:
     """k² of the damped least-squares inverse: 0 above the manipulability threshold w₀,
     k₀²(1 − w/w₀)² below it (Nakamura; Buss, 'Introduction to inverse kinematics with Jacobian
     transpose, pseudoinverse and damped least squares methods', 2004). w = √det(J Jᵀ)."""
-    w = safe_sqrt(jnp.linalg.det(J @ J.T))
+    w = safe_sqrt(linalg.spd_det(J @ J.T))
     ratio = jnp.where(threshold > 0, w / jnp.maximum(threshold, 1e-30), 1.0)
     return jnp.where(ratio < 1.0, (k0 * (1.0 - ratio)) ** 2, 0.0)
 
 
 def manipulability(J: jax.Array) -> jax.Array:
-    return safe_sqrt(jnp.linalg.det(J @ J.T))
+    return safe_sqrt(linalg.spd_det(J @ J.T))
 
 
 def dls_inverse(J: jax.Array, k2: jax.Array) -> jax.Array:
     """J# = Jᵀ (J Jᵀ + k² I)⁻¹ — equals J⁻¹ for square, well-conditioned J when k² = 0."""
     n = J.shape[0]
     A = J @ J.T + k2 * jnp.eye(n, dtype=J.dtype)
-    return jnp.linalg.solve(A, J).T
+    return linalg.spd_solve(A, J).T
 
 
 class TaskDynamics(NamedTuple):
@@ -260,11 +347,11 @@ def task_dynamics(
         H_w = Jp.T @ dyn.H @ Jp
         SG_w = Jp.T @ dyn.bias - H_w @ Jdot_qdot
     elif form == "operational":
-        Hinv_Jt = jnp.linalg.solve(dyn.H, J.T)  # (nv, n)
-        Hinv_b = jnp.linalg.solve(dyn.H, dyn.bias)
+        Hinv_Jt = linalg.spd_solve(dyn.H, J.T)  # (nv, n)
+        Hinv_b = linalg.spd_solve(dyn.H, dyn.bias)
         n = J.shape[0]
         Lambda_inv = J @ Hinv_Jt + k2 * jnp.eye(n, dtype=J.dtype)
-        H_w = jnp.linalg.inv(Lambda_inv)
+        H_w = linalg.spd_inverse(Lambda_inv)
         H_w = 0.5 * (H_w + H_w.T)
         SG_w = H_w @ (J @ Hinv_b - Jdot_qdot)
     else:  # pragma: no cover
@@ -275,15 +362,14 @@ def task_dynamics(
 def null_space_projector(dyn: JointDynamics, J: jax.Array, H_w: jax.Array) -> jax.Array:
     """Dynamically consistent null-space projector Nᵀ = I − Jᵀ J̄ᵀ, J̄ = H⁻¹ Jᵀ Λ (Khatib 1987):
     a torque Nᵀ τ₀ produces no task-space acceleration."""
-    Jbar = jnp.linalg.solve(dyn.H, J.T) @ H_w  # (nv, n)
+    Jbar = linalg.spd_solve(dyn.H, J.T) @ H_w  # (nv, n)
     nv = J.shape[1]
     return jnp.eye(nv, dtype=J.dtype) - J.T @ Jbar.T
 
 
 def forward_dynamics(dyn: JointDynamics, tau: jax.Array) -> jax.Array:
     """q̈ = H⁻¹ (τ − (C q̇ + G)) with τ the total applied joint torque."""
-    cho = jax.scipy.linalg.cho_factor(dyn.H)
-    return jax.scipy.linalg.cho_solve(cho, tau - dyn.bias)
+    return linalg.spd_solve(dyn.H, tau - dyn.bias)
 
 
 def euler(qpos: jax.Array, qvel: jax.Array, qacc: jax.Array, dt: float):
