@@ -187,7 +187,8 @@ def test_random_family_limits(random_batch):
     assert np.all(f[:, :, 1] == 0.0)
     fa = f[:, :, [0, 2]]
     assert np.abs(fa).max() <= 8.0 + 1e-4  # amplitude limit
-    assert np.all(fa <= 1e-6)  # sign=-1
+    # sign=-1; evaluate sums 15 knot differences of up to 8 N in float32 (≈ 15·8·eps ≈ 1.4e-5)
+    assert np.all(fa <= 2e-5)
     slope = np.abs(np.diff(fa, axis=1)) / DT
     assert slope.max() <= 40.0 * 1.001 + 1e-2  # slope limit
     np.testing.assert_allclose(fa[:, 0], 0.0, atol=1e-6)  # starts at 0

@@ -84,16 +84,16 @@ def evaluate(profile: ForceProfile, t) -> jax.Array:
     knot_t = jnp.asarray(profile.knot_t)
     knot_f = jnp.asarray(profile.knot_f)
     t = jnp.asarray(t, dtype=knot_t.dtype)
-    k = knot_t.shape[0]
-    # Segment [i-1, i] containing t; side='right' makes repeated times right-continuous.
-    i = jnp.clip(jnp.searchsorted(knot_t, t, side="right"), 1, k - 1)
-    t0, t1 = knot_t[i - 1], knot_t[i]
-    f0, f1 = knot_f[i - 1], knot_f[i]
+    # Sum of segment ramps: f(t) = f₀ + Σᵢ (fᵢ − fᵢ₋₁)·clip((t − tᵢ₋₁)/(tᵢ − tᵢ₋₁), 0, 1). For
+    # non-decreasing knots this is the interpolant; a zero-length segment is a step taken at
+    # t ≥ tᵢ (right-continuous). No search and no gather: under vmap on XLA:CPU a searchsorted
+    # compiles to a while loop and the indexed reads to gathers, both slow in the step.
+    t0, t1 = knot_t[:-1], knot_t[1:]
     dt = t1 - t0
     zero_len = dt <= 0
-    w = jnp.where(zero_len, 0.0, (t - t0) / jnp.where(zero_len, 1.0, dt))
-    w = jnp.clip(w, 0.0, 1.0)
-    pl = f0 + w * (f1 - f0)
+    ramp = jnp.clip((t - t0) / jnp.where(zero_len, 1.0, dt), 0.0, 1.0)
+    w = jnp.where(zero_len, (t >= t1).astype(ramp.dtype), ramp)  # (N_KNOTS − 1,)
+    pl = knot_f[0] + jnp.sum(w[:, None] * (knot_f[1:] - knot_f[:-1]), axis=0)
     sin = profile.sin_amp * jnp.sin(2.0 * jnp.pi * profile.sin_freq * t + profile.sin_phase)
     return pl + sin
 
@@ -164,6 +164,19 @@ def _paper_push(n_axes, axis, *, nominal, peak, times):
     """
     v = [0.0, nominal, nominal, peak, peak, nominal, nominal, 0.0]
     return _pack(times, v, n_axes, axis)
+
+
+def _paper_push_3d(n_axes, axis, *, nominal, peak, times, weights):
+    """The seed's push on three consecutive task axes ``axis, axis+1, axis+2`` at once (the
+    spatial arm, issue 7): axis ``axis + j`` carries ``weights[j]`` × the ``paper-push`` values
+    (same timing, so the push keeps its direction and changes its magnitude). Default weights
+    (1, 0.6, 0.4): −5/−7 N on x, −3/−4.2 N on y, −2/−2.8 N on z. Weights past the model's last
+    axis are dropped (like every named profile, it builds on any model and axis)."""
+    base = _paper_push(n_axes, axis, nominal=nominal, peak=peak, times=times)
+    knot_f = jnp.zeros_like(base.knot_f)
+    for j, w in enumerate(weights[: n_axes - axis]):
+        knot_f = knot_f.at[:, axis + j].set(w * base.knot_f[:, axis])
+    return base._replace(knot_f=knot_f)
 
 
 def _step(n_axes, axis, *, value, t0, rise):
@@ -286,6 +299,14 @@ _SPECS: dict[str, _Spec] = {
         "seed Fig. 5a push: 0→-5 N (0-0.5 s), -7 N (3-4 s), back to -5 N (4.5-6 s), release by 6.5 s",
         dict(nominal=-5.0, peak=-7.0, times=_PAPER_TIMES),
         dict(nominal=_num(), peak=_num(), times=_seq(length=8, monotone=True)),
+        8.0,
+    ),
+    "paper-push-3d": _Spec(
+        _paper_push_3d,
+        "paper-push on three axes (x, y, z) at once, scaled per axis by `weights` (1, 0.6, 0.4)",
+        dict(nominal=-5.0, peak=-7.0, times=_PAPER_TIMES, weights=(1.0, 0.6, 0.4)),
+        dict(nominal=_num(), peak=_num(), times=_seq(length=8, monotone=True),
+             weights=_seq(min_len=1, max_len=6)),
         8.0,
     ),
     "step": _Spec(

@@ -88,9 +88,12 @@ def _load_plant(name: str, x64: bool) -> Plant:
     spec = _models.MODEL_SPECS[name]
     mj = _models.load_mj_model(name)
     # Concrete arrays even when first called while tracing (they are cached across traces).
+    # On this process's own first device: under multi-process jax.distributed, devices()[0]
+    # belongs to process 0 and is not addressable from the others.
+    device = jax.local_devices()[0]
     with jax.ensure_compile_time_eval():
-        mx = mjx.put_model(mj)
-        d0 = mjx.make_data(mx)
+        mx = mjx.put_model(mj, device=device)
+        d0 = mjx.make_data(mx, device=device)
     site_id = int(mj.site("handle").id)
     jnt_range = np.full((mj.nv, 2), np.nan)
     for j in range(mj.njnt):
