@@ -94,7 +94,7 @@ def profile_from_config(cfg: Config, key: jax.Array | None = None) -> forces.For
     if name == "random":
         key = jax.random.key(cfg.seed) if key is None else key
         params = dict(cfg["force.params"])
-        params.setdefault("axes", (cfg["force.axis"],))
+        params.setdefault("axes", cfg["force.axes"] or (cfg["force.axis"],))
         return forces.random_profile(key, n, duration=cfg["sim.duration"], **params)
     return forces.make_profile(name, n, axis=cfg["force.axis"], **cfg["force.params"])
 

@@ -137,6 +137,9 @@ SCHEMA: dict[str, Key] = {
     # --- human force (SPEC §6)
     "force.profile": Key("str", "paper-push", "named force profile or 'random'"),
     "force.axis": Key("int", 0, "task axis the named profile pushes along", min=0),
+    "force.axes": Key(
+        "floats", (), "task axes of the random family, e.g. [0, 1, 2] (empty: [force.axis])"
+    ),
     "force.scale": Key("float", 1.0, "multiplies the profile", min=0.0),
     "force.params": Key("table", {}, "profile parameters (see vacjax.forces)"),
     # --- metrics (SPEC §7)
@@ -360,6 +363,15 @@ def _check_cross(v: dict[str, Any], spec: ModelSpec) -> None:
             f"force.axis = {v['force.axis']!r}: expected an axis index < {spec.n} "
             f"(axes {list(spec.axes)})"
         )
+    axes = v["force.axes"]
+    if any(not float(a).is_integer() or not 0 <= a < spec.n for a in axes) or len(
+        set(axes)
+    ) != len(axes):
+        raise ConfigError(
+            f"force.axes = {list(axes)!r}: expected distinct axis indices < {spec.n} "
+            f"(axes {list(spec.axes)})"
+        )
+    v["force.axes"] = tuple(int(a) for a in axes)
     for i, (lo, hi) in enumerate(zip(v["admittance.xdot_min"], v["admittance.xdot_max"])):
         if not lo < hi:
             raise ConfigError(

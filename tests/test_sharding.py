@@ -1,0 +1,99 @@
+"""Several devices and several processes give the single-device result.
+
+* 2 forced CPU devices (``XLA_FLAGS=--xla_force_host_platform_device_count=2``, in a
+  subprocess because the flag must be set before JAX starts): the sweep's shard_map splits each
+  call's instances over the devices.
+* 2 local processes under ``jax.distributed`` (multi-controller JAX, one CPU device each): each
+  takes every other chunk and writes its own part of the same store.
+
+Both run ``sweeps/small.toml`` through the CLI and are compared with an in-process single-device
+run of the same spec. The subprocesses use the persistent compilation cache, so they are quick
+after the first run on a machine (they compile ~30 s each the first time on a 2-core CPU).
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from vacjax import sweep
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SMALL = ROOT / "sweeps" / "small.toml"
+# Two forced CPU devices run the same per-device program on the same inputs, yet XLA:CPU
+# compiles a 2-device executable with other thread partitioning/fusion and the float32 results
+# differ in the last bits of float32 sums accumulated over the horizon (seen: ≤ 2.1e-7 absolute
+# on metrics of size ~1e-3). Allow a relative 1e-5 of each metric's largest magnitude.
+SHARD_RTOL = 1e-5
+SHARD_ATOL_OF_MAX = 1e-5
+TIMEOUT_S = 400
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    from vacjax import provenance
+
+    provenance.enable_compilation_cache()
+    spec = sweep.load_spec(SMALL)
+    store = tmp_path_factory.mktemp("ref") / "ref.zarr"
+    sweep.run_sweep(spec, store, progress=False)
+    return spec, sweep.open_store(store).load()
+
+
+def _cli(args, env_extra=None):
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    env.update(env_extra or {})
+    return subprocess.Popen([sys.executable, "-m", "vacjax.cli", "sweep", str(SMALL), *args,
+                             "--no-progress"], env=env, cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def _finish(proc):
+    out, _ = proc.communicate(timeout=TIMEOUT_S)
+    assert proc.returncode == 0, out
+    return out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_devices_equal_one(reference, tmp_path):
+    spec, ref = reference
+    store = tmp_path / "sharded.zarr"
+    out = _finish(_cli(["--out", str(store)],
+                       {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}))
+    assert "2 device(s)" in out
+    ds = sweep.open_store(store).load()
+    assert ds.attrs["device"].endswith("x2")
+    for m in spec.metrics:
+        a, b = ds[m].values, ref[m].values
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b), err_msg=m)
+        scale = np.nanmax(np.abs(b)) if np.any(np.isfinite(b)) else 0.0
+        np.testing.assert_allclose(a, b, rtol=SHARD_RTOL, atol=SHARD_ATOL_OF_MAX * scale,
+                                   err_msg=m)
+    np.testing.assert_array_equal(ds["diverged"].values, ref["diverged"].values)
+
+
+def test_two_processes_equal_one(reference, tmp_path):
+    spec, ref = reference
+    store = tmp_path / "multi.zarr"
+    port = _free_port()
+    common = ["--out", str(store), "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
+    procs = [_cli(common + ["--process-id", str(i)]) for i in range(2)]
+    outs = [_finish(p) for p in procs]
+    assert all("wrote 4 chunk(s)" in o for o in outs), outs  # 8 chunks, half each
+    marks = sweep.done_chunks(store)
+    assert len(marks) == 8
+    ds = sweep.open_store(store).load()
+    for m in spec.metrics:  # one device per process: the very same program, the same bits
+        np.testing.assert_array_equal(ds[m].values, ref[m].values, err_msg=m)

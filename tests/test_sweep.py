@@ -1,0 +1,172 @@
+"""Sweeps: Zarr store layout, resume after an injected failure, one cell alone, spec checks.
+
+All runs use ``sweeps/small.toml`` (2 × 2 grid × 32 instances, 0.3 s, chunk 16), whose axes live
+in Instance and Params, so the whole module compiles one program (shared by every test).
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+import pytest
+
+from vacjax import metrics as met
+from vacjax import sweep
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SMALL = ROOT / "sweeps" / "small.toml"
+
+
+@pytest.fixture(scope="module")
+def spec():
+    from vacjax import provenance
+
+    # the CLI's persistent compilation cache: a warm machine skips the ~30 s compile
+    provenance.enable_compilation_cache()
+    return sweep.load_spec(SMALL)
+
+
+@pytest.fixture(scope="module")
+def full_store(spec, tmp_path_factory):
+    store = tmp_path_factory.mktemp("sweep") / "full.zarr"
+    info = sweep.run_sweep(spec, store, progress=False)
+    assert info["chunks_written"] == spec.n_cells * 2
+    return store
+
+
+def _load(store):
+    return sweep.open_store(store).load()
+
+
+def _assert_same(a, b, names):
+    for m in names:
+        np.testing.assert_array_equal(a[m].values, b[m].values, err_msg=m)
+
+
+def test_store_opens_with_plain_xarray(spec, full_store):
+    import xarray as xr
+
+    ds = xr.open_zarr(str(full_store))
+    assert ds["vel_rmse"].dims == ("plant.mass_error_scale", "margin", "instance")
+    assert dict(ds.sizes) == {"plant.mass_error_scale": 2, "margin": 2, "instance": 32}
+    np.testing.assert_array_equal(ds["plant.mass_error_scale"].values, [0.5, 1.0])
+    assert list(ds["margin"].values) == ["tight", "nominal"]  # categorical: string coordinate
+    np.testing.assert_array_equal(ds["instance"].values, np.arange(32))
+    assert set(ds.data_vars) == set(met.METRIC_NAMES)
+    for m in met.METRIC_NAMES:
+        assert ds[m].attrs["units"] == met.UNITS[m]
+    for k in ("spec_hash", "spec_json", "spec_toml", "seed", "device", "provenance",
+              "jax_version", "mujoco_version", "vacjax_version"):
+        assert k in ds.attrs, k
+    assert ds.attrs["spec_hash"] == spec.spec_hash()
+    assert ds.attrs["seed"] == 7
+    assert np.all(np.isfinite(ds["vel_rmse"].values)), "every instance computed"
+    # per-instance randomness: instances of one cell differ
+    assert np.unique(ds["vel_rmse"].values[0, 0]).size > 16
+
+
+def test_resume_after_injected_failure_equals_uninterrupted(spec, full_store, tmp_path):
+    store = tmp_path / "resumed.zarr"
+    with pytest.raises(RuntimeError, match="injected failure after 3 chunks"):
+        sweep.run_sweep(spec, store, progress=False, fail_after_chunks=3)
+    assert len(sweep.done_chunks(store)) == 3
+    partial = _load(store)
+    assert np.isnan(partial["vel_rmse"].values).sum() == (8 - 3) * 16
+    info = sweep.run_sweep(spec, store, progress=False)
+    assert info["chunks_skipped"] == 3 and info["chunks_written"] == 5
+    _assert_same(_load(store), _load(full_store), spec.metrics)
+    again = sweep.run_sweep(spec, store, progress=False)  # complete: nothing to do
+    assert again["chunks_written"] == 0
+
+
+def test_one_cell_alone_reproduces_its_bits(spec, full_store, tmp_path):
+    cell = 2  # mass_error_scale = 1.0, margin = tight
+    store = tmp_path / "cell.zarr"
+    sweep.run_sweep(spec, store, progress=False, cells=[cell])
+    alone, full = _load(store), _load(full_store)
+    idx = sweep.cell_index_tuple(spec, cell)
+    for m in spec.metrics:
+        np.testing.assert_array_equal(alone[m].values[idx], full[m].values[idx], err_msg=m)
+    assert np.all(np.isnan(alone["vel_rmse"].values[0]))  # the other cells were not run
+    values = sweep.evaluate_cell(sweep.make_plan(spec), cell)
+    np.testing.assert_array_equal(values["vel_rmse"], full["vel_rmse"].values[idx])
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "spec.toml"
+    p.write_text(text)
+    return p
+
+
+BASE = """
+[sweep]
+scenario = "paper-fig7"
+instances = 4
+[config]
+sim.duration = 0.3
+"""
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        ('[axes]\n"controller.nope" = [1.0, 2.0]\n', "'controller.nope' is not a configuration key"),
+        ('[axes]\n"controller.phi" = []\n', "empty axis"),
+        ('[random]\nmodel_error = 0.5\n[axes]\n"controller.phi" = [0.1]\n',
+         "random.model_error = 0.5: expected a value >= 1.0"),
+        ('[random]\nmass_wobble = 2\n', "random.mass_wobble = 2: unknown distribution key"),
+        ('[axes]\n"controller.phi" = [0.1, -1.0]\n',
+         "controller.phi = -1.0: expected a value > 0.0"),
+        ('[axes]\n"controller.bound" = ["paper", "guess"]\n', "controller.bound = 'guess'"),
+        ('[grid]\nx = 1\n', "[grid]: unknown section"),
+    ],
+)
+def test_bad_spec_fails_before_any_work(tmp_path, extra, message):
+    from vacjax import cli
+
+    path = _write(tmp_path, BASE + extra)
+    with pytest.raises(sweep.SweepError) as err:
+        sweep.load_spec(path)
+    assert message in str(err.value)
+    store = tmp_path / "never.zarr"
+    assert cli.main(["--no-cache", "sweep", str(path), "--out", str(store)]) == 2
+    assert not store.exists()
+
+
+def test_mismatched_store_is_refused_and_untouched(spec, full_store, tmp_path):
+    other = sweep.load_spec(SMALL, overrides=["controller.lam=125"])
+    assert other.spec_hash() != spec.spec_hash()
+    before = _load(full_store)
+    with pytest.raises(sweep.SweepError, match="holds a sweep of another spec"):
+        sweep.run_sweep(other, full_store, progress=False)
+    _assert_same(_load(full_store), before, spec.metrics)
+    assert sweep.open_store(full_store).attrs["spec_hash"] == spec.spec_hash()
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "keep.txt").write_text("mine")
+    with pytest.raises(sweep.SweepError, match="not a vacjax sweep store"):
+        sweep.run_sweep(spec, junk, progress=False)
+    assert (junk / "keep.txt").read_text() == "mine"
+
+
+def test_categorical_axis_selects_program_numeric_axes_share_one(tmp_path):
+    text = BASE + ('[axes]\n"controller.bound" = ["paper", "corrected", "measured"]\n'
+                   '"controller.phi" = [0.05, 0.1]\n"plant.acc_noise_std" = [0.0, 0.5]\n')
+    plan = sweep.make_plan(sweep.load_spec(_write(tmp_path, text)))
+    assert len(plan.setups) == 3  # one per bound; φ (Params) and noise (Instance) share
+    assert all(s.noisy for s in plan.setups)  # std-0 noise cells run the noisy program
+    text2 = BASE + '[axes]\n"sim.duration" = [0.2, 0.3]\n'
+    assert len(sweep.make_plan(sweep.load_spec(_write(tmp_path, text2))).setups) == 2
+
+
+def test_dry_run_prints_plan_and_creates_nothing(tmp_path, capsys):
+    from vacjax import cli
+
+    store = tmp_path / "dry.zarr"
+    assert cli.main(["--no-cache", "sweep", str(SMALL), "--dry-run", "--out", str(store)]) == 0
+    out = capsys.readouterr().out
+    assert "4 cells × 32 instances = 128 instances" in out
+    assert "margin" in out and "tight, nominal" in out
+    assert "memory" in out and "time" in out
+    assert not store.exists()

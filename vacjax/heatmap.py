@@ -1,0 +1,308 @@
+"""``vacjax heatmap`` and ``vacjax report``: read a sweep store (plain ``xarray.open_zarr``).
+
+A heatmap shows one statistic of one metric over two grid axes (``--x``, ``--y``), optionally as
+small multiples over a third (``--facet``). Every other grid axis must be fixed with
+``--sel AXIS=VALUE`` (axes of length 1 are fixed implicitly), or pooled into the per-cell sample
+with ``--pool`` (then a cell's statistic is over instances × the pooled axes' values). Cells in
+which any instance diverged are hatched; cells with no finished instance are grey.
+
+Statistics over a cell's sample (non-finite values, e.g. ``reach_time`` of an instance that
+never reached the layer, are left out): ``mean``, ``median``, ``p95``, ``max``, ``min``, and
+``frac_gt:T`` — the fraction of finished instances whose value exceeds T (non-finite counts as
+exceeding, so a diverged instance is never counted as good).
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+import sys
+from typing import Sequence
+
+import numpy as np
+
+from vacjax.config import ConfigError
+
+STATS = ("mean", "median", "p95", "max", "min", "frac_gt:T")
+REPORT_METRICS = ("vel_rmse", "chatter_tv", "chatter_hf", "in_layer_frac",
+                  "reachability_violation_frac", "gain_conservatism")
+
+
+class HeatmapError(ConfigError):
+    """Bad heatmap/report arguments (printed cleanly by the CLI)."""
+
+
+def _open(store: str):
+    import xarray as xr
+
+    path = pathlib.Path(store)
+    if not path.exists():
+        raise HeatmapError(f"STORE {store!r}: not found")
+    try:
+        return xr.open_zarr(str(path))
+    except Exception as e:  # noqa: BLE001 — report what zarr said
+        raise HeatmapError(f"STORE {store!r}: not a readable Zarr store ({e})") from None
+
+
+def _grid_dims(ds) -> list[str]:
+    return [d for d in ds["diverged"].dims if d != "instance"]
+
+
+def _match(ds, dim: str, text: str):
+    """The coordinate value of ``dim`` written as ``text`` (string or number)."""
+    values = ds[dim].values
+    for v in values:
+        if str(v) == text:
+            return v
+        try:
+            if math.isclose(float(v), float(text), rel_tol=1e-9, abs_tol=1e-12):
+                return v
+        except (TypeError, ValueError):
+            pass
+    raise HeatmapError(f"--sel {dim}={text}: not a value of {dim}; expected one of "
+                       f"{[str(v) for v in values]}")
+
+
+def parse_stat(stat: str):
+    """``(name, threshold)``; raises on an unknown statistic."""
+    if stat.startswith("frac_gt:"):
+        try:
+            return "frac_gt", float(stat.split(":", 1)[1])
+        except ValueError:
+            raise HeatmapError(f"--stat {stat!r}: expected frac_gt:NUMBER") from None
+    if stat not in ("mean", "median", "p95", "max", "min"):
+        raise HeatmapError(f"--stat {stat!r}: expected one of {list(STATS)}")
+    return stat, None
+
+
+def reduce_stat(values: np.ndarray, done: np.ndarray, stat: str) -> np.ndarray:
+    """Statistic over the last axis. ``done``: which samples were computed (False: NaN)."""
+    name, thr = parse_stat(stat)
+    v = np.where(done, values, np.nan).astype(float)
+    n_done = done.sum(-1)
+    finite = np.isfinite(v)
+    with np.errstate(all="ignore"):
+        if name == "frac_gt":
+            hit = np.where(finite, v > thr, True) & done
+            out = hit.sum(-1) / np.maximum(n_done, 1)
+        else:
+            fn = {"mean": np.nanmean, "median": np.nanmedian, "max": np.nanmax, "min": np.nanmin,
+                  "p95": lambda a, axis: np.nanpercentile(a, 95, axis=axis)}[name]
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                out = fn(np.where(finite, v, np.nan), axis=-1)
+    return np.where(n_done > 0, out, np.nan)
+
+
+def cell_table(ds, metric: str, dims: Sequence[str], sel: Sequence[str] = (), pool: bool = False):
+    """(stat-ready values of shape (*dims, S), done mask, diverged counts (*dims), coords)."""
+    if metric not in ds.data_vars:
+        raise HeatmapError(f"--metric {metric!r}: not in the store; expected one of "
+                           f"{sorted(ds.data_vars)}")
+    grid = _grid_dims(ds)
+    for d in dims:
+        if d not in grid:
+            raise HeatmapError(f"axis {d!r}: not a grid axis of the store; expected one of {grid}")
+    if len(set(dims)) != len(dims):
+        raise HeatmapError(f"axes {list(dims)}: --x, --y and --facet must differ")
+    chosen = {}
+    for s in sel:
+        if "=" not in s:
+            raise HeatmapError(f"--sel {s!r}: expected AXIS=VALUE")
+        k, v = (t.strip() for t in s.split("=", 1))
+        if k not in grid:
+            raise HeatmapError(f"--sel {s!r}: {k!r} is not a grid axis; expected one of {grid}")
+        if k in dims:
+            raise HeatmapError(f"--sel {s!r}: {k!r} is plotted; select only the other axes")
+        chosen[k] = _match(ds, k, v)
+    rest = [d for d in grid if d not in dims and d not in chosen]
+    free = [d for d in rest if ds.sizes[d] > 1]
+    if free and not pool:
+        desc = "; ".join(f"{d} = {[str(v) for v in ds[d].values]}" for d in free)
+        raise HeatmapError(
+            f"grid axes {free} are neither plotted nor selected ({desc}): fix them with "
+            f"--sel AXIS=VALUE, or pool them into each cell's sample with --pool"
+        )
+    sub = ds[[metric, "diverged"]].sel(chosen) if chosen else ds[[metric, "diverged"]]
+    sample = [d for d in sub[metric].dims if d not in dims]
+    da = sub[metric].transpose(*dims, *sample).values
+    dv = sub["diverged"].transpose(*dims, *sample).values
+    shape = da.shape[: len(dims)] + (-1,)
+    da, dv = da.reshape(shape), dv.reshape(shape)
+    done = np.isfinite(dv)
+    n_div = np.where(done, dv > 0, False).sum(-1)
+    return da, done, n_div, chosen
+
+
+def _label(ds, dim: str) -> str:
+    units = ds[dim].attrs.get("units", "")
+    return f"{dim} [{units}]" if units else dim
+
+
+def _fmt(v: float) -> str:
+    if not np.isfinite(v):
+        return "n/a"
+    a = abs(v)
+    if a != 0 and (a < 1e-2 or a >= 1e4):
+        return f"{v:.2e}"
+    return f"{v:.3g}"
+
+
+def heatmap(store: str, x: str, y: str, metric: str, out: str, stat: str = "mean",
+            facet: str | None = None, sel: Sequence[str] = (), pool: bool = False,
+            annotate: bool = False, log: bool = False, title: str | None = None,
+            cmap: str = "viridis") -> pathlib.Path:
+    """Write a PNG heatmap of ``stat(metric)`` over (x, y) [× facet]. Returns the path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm, Normalize
+    from matplotlib.patches import Patch, Rectangle
+
+    parse_stat(stat)
+    ds = _open(store)
+    dims = ([facet] if facet else []) + [y, x]
+    values, done, n_div, chosen = cell_table(ds, metric, dims, sel, pool)
+    z = reduce_stat(values, done, stat)  # (F?, Y, X)
+    n_done = done.sum(-1)
+    if not facet:
+        z, n_div, n_done = z[None], n_div[None], n_done[None]
+    n_f = z.shape[0]
+    finite = z[np.isfinite(z)]
+    if log:
+        pos = finite[finite > 0]
+        norm = LogNorm(vmin=pos.min() if pos.size else 1e-6, vmax=pos.max() if pos.size else 1.0)
+    else:
+        lo, hi = (finite.min(), finite.max()) if finite.size else (0.0, 1.0)
+        norm = Normalize(vmin=lo, vmax=hi if hi > lo else lo + 1e-12)
+    ny, nx = z.shape[1], z.shape[2]
+    w = min(4.2 + 0.35 * nx, 7.5)
+    fig, axes = plt.subplots(1, n_f, figsize=(w * n_f + 0.8, 1.2 + 0.42 * ny + 1.6),
+                             squeeze=False, constrained_layout=True)
+    units = ds[metric].attrs.get("units", "")
+    cm = plt.get_cmap(cmap).with_extremes(bad="0.85")
+    im = None
+    for f in range(n_f):
+        ax = axes[0, f]
+        data = np.ma.masked_invalid(z[f])
+        im = ax.imshow(data, origin="lower", aspect="auto", cmap=cm, norm=norm,
+                       interpolation="nearest")
+        ax.set_xticks(range(nx), [str(v) for v in ds[x].values], rotation=30 if nx > 4 else 0)
+        ax.set_yticks(range(ny), [str(v) for v in ds[y].values])
+        ax.set_xlabel(_label(ds, x))
+        if f == 0:
+            ax.set_ylabel(_label(ds, y))
+        if facet:
+            ax.set_title(f"{facet} = {ds[facet].values[f]}", fontsize=9)
+        for j in range(ny):
+            for i in range(nx):
+                if n_div[f, j, i] > 0:
+                    ax.add_patch(Rectangle((i - 0.5, j - 0.5), 1, 1, fill=False, hatch="////",
+                                           edgecolor="red", lw=1.2))
+                if annotate:
+                    txt = _fmt(z[f, j, i])
+                    if n_div[f, j, i] > 0:
+                        txt += f"\n{n_div[f, j, i]}/{n_done[f, j, i]} div"
+                    val = z[f, j, i]
+                    dark = np.isfinite(val) and norm(val) < 0.5
+                    ax.text(i, j, txt, ha="center", va="center", fontsize=7,
+                            color="white" if dark else "black")
+    cb = fig.colorbar(im, ax=axes[0, :].tolist(), shrink=0.9)
+    cb.set_label(f"{stat}({metric})" + (f" [{units}]" if units and not stat.startswith("frac") else ""))
+    if np.any(n_div > 0):
+        fig.legend(handles=[Patch(fill=False, hatch="////", edgecolor="red",
+                                  label="≥ 1 instance diverged")],
+                   loc="lower left", fontsize=7, frameon=False)
+    fixed = ", ".join(f"{k}={v}" for k, v in chosen.items())
+    n_per = int(np.max(n_done)) if n_done.size else 0
+    sub = f"{n_per} samples/cell" + (f"; {fixed}" if fixed else "") + ("; pooled" if pool else "")
+    fig.suptitle(title or f"{ds.attrs.get('title', store)} — {stat}({metric})\n{sub}",
+                 fontsize=9)
+    path = pathlib.Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def report(store: str, metrics: Sequence[str] | None = None, stat: str = "mean",
+           file=None) -> None:
+    """Print one row per grid cell: its axis values, finished/total instances, diverged count,
+    and ``stat`` (plus p95) of each metric."""
+    file = sys.stdout if file is None else file
+    parse_stat(stat)
+    ds = _open(store)
+    grid = _grid_dims(ds)
+    names = list(metrics) if metrics else [m for m in REPORT_METRICS if m in ds.data_vars]
+    for m in names:
+        if m not in ds.data_vars:
+            raise HeatmapError(f"--metrics {m!r}: not in the store; expected some of "
+                               f"{sorted(ds.data_vars)}")
+    n_inst = ds.sizes["instance"]
+    print(f"{ds.attrs.get('title', store)}  (spec {ds.attrs.get('spec_hash', '?')}, "
+          f"seed {ds.attrs.get('seed', '?')}, device {ds.attrs.get('device', '?')})", file=file)
+    tables = {m: cell_table(ds, m, grid)[:2] for m in names}
+    _, done, n_div, _ = cell_table(ds, "diverged", grid)
+    heads = grid + ["done", "div"] + [f"{stat}/p95 {m} [{ds[m].attrs.get('units', '')}]"
+                                      for m in names]
+    rows = []
+    for idx in np.ndindex(*[ds.sizes[d] for d in grid]):
+        row = [str(ds[d].values[i]) for d, i in zip(grid, idx)]
+        row += [f"{int(done[idx].sum())}/{n_inst}", str(int(n_div[idx]))]
+        for m in names:
+            v, dn = tables[m]
+            a = reduce_stat(v[idx][None], dn[idx][None], stat)[0]
+            b = reduce_stat(v[idx][None], dn[idx][None], "p95")[0]
+            row.append(f"{_fmt(a)} / {_fmt(b)}")
+        rows.append(row)
+    widths = [max(len(h), *(len(r[k]) for r in rows)) for k, h in enumerate(heads)]
+    print("  ".join(h.ljust(w) for h, w in zip(heads, widths)), file=file)
+    print("  ".join("-" * w for w in widths), file=file)
+    for r in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(r, widths)), file=file)
+    total = int(done.sum())
+    print(f"{total}/{done.size} instances finished, {int(n_div.sum())} diverged", file=file)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("heatmap", help="heatmap of a sweep metric over two grid axes → PNG")
+    p.add_argument("store", help="sweep Zarr store")
+    p.add_argument("--x", required=True, help="grid axis on the horizontal")
+    p.add_argument("--y", required=True, help="grid axis on the vertical")
+    p.add_argument("--metric", required=True, help="metric name (vacjax.metrics.METRIC_NAMES)")
+    p.add_argument("--stat", default="mean", help="mean | median | p95 | max | min | frac_gt:T")
+    p.add_argument("--facet", default=None, help="grid axis drawn as small multiples")
+    p.add_argument("--sel", action="append", default=[], metavar="AXIS=VALUE",
+                   help="fix another grid axis at one value (repeatable)")
+    p.add_argument("--pool", action="store_true",
+                   help="pool unplotted, unselected axes into each cell's sample")
+    p.add_argument("--annotate", action="store_true", help="write each cell's value")
+    p.add_argument("--log", action="store_true", help="logarithmic colour scale")
+    p.add_argument("--title", default=None)
+    p.add_argument("--cmap", default="viridis")
+    p.add_argument("--out", required=True, help="output PNG")
+    p.set_defaults(func=main_heatmap)
+
+    r = sub.add_parser("report", help="per-cell summary table of a sweep store")
+    r.add_argument("store", help="sweep Zarr store")
+    r.add_argument("--metrics", default=None, help="comma-separated metrics (default: the "
+                                                    "study metrics present)")
+    r.add_argument("--stat", default="mean", help="mean | median | p95 | max | min | frac_gt:T")
+    r.set_defaults(func=main_report)
+
+
+def main_heatmap(args) -> int:
+    path = heatmap(args.store, args.x, args.y, args.metric, args.out, stat=args.stat,
+                   facet=args.facet, sel=args.sel, pool=args.pool, annotate=args.annotate,
+                   log=args.log, title=args.title, cmap=args.cmap)
+    print(f"wrote {path} ({path.stat().st_size / 1024:.0f} kB)", file=sys.stderr)
+    return 0
+
+
+def main_report(args) -> int:
+    metrics = [m.strip() for m in args.metrics.split(",")] if args.metrics else None
+    report(args.store, metrics, args.stat)
+    return 0
