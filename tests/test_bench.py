@@ -1,0 +1,110 @@
+"""``vacjax bench``: input checks, the JSON it writes, ratios, and the scale/cache modes.
+
+No timing is asserted (timings live in the benchmark output): the tests check that every
+implementation is measured, reported under its key, and that the ratios are the ratios.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+import vacjax  # noqa: F401  (quiet mjx import)
+from vacjax import bench, cli
+from vacjax import reference as ref
+
+REQUIRED_KEYS = (
+    "batch", "physics_steps_per_s", "closed_loop_steps_per_s", "reference_steps_per_s",
+    "batch_peer_steps_per_s", "batch_physics_steps_per_s", "ratio_physics", "ratio_reference",
+    "ratio_batch_peer", "compile_s", "peak_rss_mb", "device",
+)
+
+
+def _argv(tmp_path, *extra):
+    return ["--no-cache", "bench", "--steps", "8", "--repeat", "1", "--json",
+            str(tmp_path / "b.json"), *extra]
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    """One CLI run at batch 2 with every implementation (one closed-loop compile, one
+    physics compile; the reference on one process)."""
+    tmp = tmp_path_factory.mktemp("bench")
+    rc = cli.main(_argv(tmp, "--batch", "2", "--ref-instances", "1", "--nthread", "1"))
+    return rc, json.loads((tmp / "b.json").read_text())
+
+
+def test_json_has_every_key(small_run):
+    rc, doc = small_run
+    assert rc == 0
+    assert {"date", "versions", "device", "model", "steps", "results"} <= set(doc)
+    (row,) = doc["results"]
+    for k in REQUIRED_KEYS:
+        assert k in row, k
+    assert row["batch"] == 2 and row["reference_instances"] == 1
+    assert row["device"] == doc["device"]
+
+
+def test_every_implementation_measured_and_ratios_consistent(small_run):
+    _, doc = small_run
+    (row,) = doc["results"]
+    b = row["closed_loop_steps_per_s"]
+    assert b > 0 and row["physics_steps_per_s"] > 0 and row["reference_steps_per_s"] > 0
+    assert row["ratio_physics"] == pytest.approx(b / row["physics_steps_per_s"])
+    assert row["ratio_reference"] == pytest.approx(b / row["reference_steps_per_s"])
+    if ref.batch_available():
+        assert row["ratio_batch_peer"] == pytest.approx(b / row["batch_peer_steps_per_s"])
+        assert row["batch_physics_steps_per_s"] > 0
+    assert row["compile_s"] >= 0 and row["peak_rss_mb"] > 0
+
+
+def test_table_shows_missing_values_as_dashes():
+    row = {"batch": 4, "closed_loop_steps_per_s": 2.5e6, "physics_steps_per_s": None}
+    text = bench.format_table([row])
+    assert "2.5M" in text and "—" in text and text.splitlines()[0].split()[0] == "batch"
+
+
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["bench", "--batch", "0,4"], "--batch"),
+        (["bench", "--batch", "a"], "--batch"),
+        (["bench", "--skip", "z"], "--skip"),
+        (["bench", "--model", "ur5"], "--model"),
+    ],
+)
+def test_bad_arguments_are_refused(argv, needle, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--no-cache", *argv])
+    assert e.value.code == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_bad_json_directory_fails_before_work(tmp_path, capsys):
+    rc = cli.main(["--no-cache", "bench", "--json", str(tmp_path / "missing" / "b.json")])
+    assert rc == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_short_horizon_is_refused(capsys):
+    assert cli.main(["--no-cache", "bench", "--steps", "1"]) == 2
+    assert "--steps" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_scale_mode_writes_both_curves(tmp_path):
+    rc = cli.main(_argv(tmp_path, "--scale", "--max-batch", "4", "--scale-steps", "8",
+                        "--scale-batch", "2", "--horizons", "8,16"))
+    assert rc == 0
+    scale = json.loads((tmp_path / "b.json").read_text())["scale"]
+    assert [r["batch"] for r in scale["batch"]] == [1, 4]
+    assert [r["steps"] for r in scale["horizon"]] == [8, 16]
+    assert all(r["ns_per_step"] > 0 for r in scale["batch"] + scale["horizon"])
+
+
+@pytest.mark.slow
+def test_compile_cache_first_run_and_cached():
+    cc = bench.compile_cache_times("gen3_planar3", 2, 8)
+    assert cc["cache_entries"] > 0
+    assert cc["first_run_compile_s"] >= 0 and cc["cached_compile_s"] >= 0

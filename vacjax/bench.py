@@ -1,0 +1,455 @@
+"""``vacjax bench``: vacjax against the alternatives, side by side in one process (issue 6).
+
+Five ways to run the same study, each reported as controlled (or physics) steps per second =
+batch × steps / run time, measured after a warm-up call and ``block_until_ready``:
+
+* (a) physics-only MJX: ``mjx.step`` scanned over the horizon, vmapped over the batch, with the
+  per-instance true link masses (``mjx.Model`` fields ``body_mass``/``body_inertia`` batched);
+* (b) the full vacjax closed loop (:func:`vacjax.rollout.rollout`, all-batched instances from
+  :func:`vacjax.randomize.draw_batch`): proposed surface, reachability gain, variable boundary
+  layer, AFC with the LPF2 → PSMF filter chain, SPEC §7 metrics accumulated online;
+* (c) the same law in NumPy over MuJoCo C, one instance at a time, one process per core
+  (:func:`vacjax.reference.run_reference_parallel`); its rate does not depend on the batch, so it
+  is measured on ``--ref-instances`` instances;
+* (d) ``mujoco.batch`` (C thread pool) for plant and believed model + the law vectorised in NumPy
+  (:class:`vacjax.reference.BatchPeer`);
+* (e) ``mujoco.batch`` physics alone, one ``step(nstep=steps)`` call (the native floor).
+
+Compile time (first call − steady call for (b); ``lower().compile()`` for (a)) and peak RSS are
+reported separately, with the device, date and versions. ``--scale`` prints throughput against
+batch size and horizon; ``--compile-cache`` measures first-run vs cached compile through the
+persistent compilation cache in fresh processes. The reference (c) and peer (d) run float64 and
+noise-free; ``tests/test_reference.py`` checks they compute vacjax's trajectory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import pathlib
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+
+SCENARIO = "paper-fig8-leading"
+# The benchmark's law: Fig. 8b with the seed's filter chain (LPF2 → PSMF) in the AFC loop.
+LAW_OVERRIDES = {"controller.filter": "lowpass_psmf"}
+# gen3 (7-DoF, 6-D task): the scenario's masses are for the planar arm's 3 links.
+MODEL_OVERRIDES = {
+    "gen3_planar3": {},
+    "gen3": {"sim.model": "gen3", "plant.true_masses": [], "plant.model_masses": []},
+}
+# Per-instance randomisation (every Instance field batched, noise-free so (c)/(d) can follow).
+DIST = {"true_mass_jitter": 0.1, "model_error": 1.5, "force": "perturb", "q0_jitter": 0.05}
+PEERS = ("a", "b", "c", "d", "e")
+DEFAULT_BATCHES = (1, 64, 1024, 4096)
+
+
+# ------------------------------------------------------------------------------------------
+# Building the benchmark's study
+# ------------------------------------------------------------------------------------------
+
+
+def bench_config(model: str, steps: int):
+    from vacjax import config as config_lib
+
+    if model not in MODEL_OVERRIDES:
+        raise config_lib.ConfigError(
+            f"--model {model!r}: expected one of {sorted(MODEL_OVERRIDES)}"
+        )
+    over = {**LAW_OVERRIDES, **MODEL_OVERRIDES[model]}
+    cfg = config_lib.load(SCENARIO, (), over)
+    return cfg.replace(**{"sim.duration": steps * cfg["sim.dt"]})
+
+
+def build(model: str, batch: int, steps: int, seed: int = 0):
+    """(cfg, setup, params, batched instance) of the benchmark study."""
+    from vacjax import assemble, randomize
+
+    cfg = bench_config(model, steps)
+    setup = dataclasses.replace(assemble.setup_from_config(cfg, record_every=0), n_steps=steps)
+    params = assemble.params_from_config(cfg)
+    keys = randomize.cell_keys(seed, 0, np.arange(batch))
+    inst = randomize.draw_batch(cfg, DIST, keys)
+    return cfg, setup, params, inst
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _timed(fn, repeat: int, min_time: float = 1.0) -> float:
+    """Best wall time of ``fn()`` over up to ``repeat`` calls (stops once ``min_time`` spent)."""
+    best, spent = float("inf"), 0.0
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        fn()
+        dt = time.perf_counter() - t0
+        best, spent = min(best, dt), spent + dt
+        if spent >= min_time:
+            break
+    return best
+
+
+# ------------------------------------------------------------------------------------------
+# (a) and (b)
+# ------------------------------------------------------------------------------------------
+
+
+def physics_fn(model: str, steps: int):
+    """(a): jitted ``(body_scale (B, nbody), qpos0 (B, nv)) -> qpos (B, nv)`` after ``steps``
+    ``mjx.step`` calls with per-instance masses."""
+    import jax
+    from mujoco import mjx
+
+    from vacjax import plant as plant_lib
+
+    p = plant_lib.load_plant(model)
+    mx = p.mjx_model
+
+    def one(scale, qpos0):
+        m = mx.tree_replace({"body_mass": mx.body_mass * scale,
+                             "body_inertia": mx.body_inertia * scale[:, None]})
+        d = mjx.make_data(m).replace(qpos=qpos0)
+        d, _ = jax.lax.scan(lambda d, _: (mjx.step(m, d), None), d, None, length=steps)
+        return d.qpos
+
+    return jax.jit(jax.vmap(one)), p
+
+
+def measure_physics(model: str, inst, steps: int, repeat: int) -> dict[str, float]:
+    import jax
+
+    fn, p = physics_fn(model, steps)
+    scale = jax.vmap(p.body_scale)(inst.true_scale.astype(p.dtype))
+    q0 = inst.q0.astype(p.dtype)
+    t0 = time.perf_counter()
+    compiled = fn.lower(scale, q0).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(scale, q0))  # warm-up
+    run = _timed(lambda: jax.block_until_ready(compiled(scale, q0)), repeat)
+    B = q0.shape[0]
+    return {"steps_per_s": B * steps / run, "run_s": run, "compile_s": compile_s}
+
+
+def measure_closed_loop(setup, params, inst, repeat: int) -> dict[str, float]:
+    import jax
+
+    from vacjax import rollout
+
+    axes = rollout.all_batched(inst)
+    t0 = time.perf_counter()
+    out = rollout.rollout(setup, params, inst, inst_axes=axes)
+    jax.block_until_ready(out)
+    first = time.perf_counter() - t0
+    run = _timed(lambda: jax.block_until_ready(rollout.rollout(setup, params, inst,
+                                                               inst_axes=axes)), repeat)
+    B = inst.q0.shape[0]
+    metrics = out[0]
+    return {"steps_per_s": B * setup.n_steps / run, "run_s": run,
+            "compile_s": max(first - run, 0.0),
+            "diverged_frac": float(np.mean(np.asarray(metrics["diverged"])))}
+
+
+# ------------------------------------------------------------------------------------------
+# One benchmark row
+# ------------------------------------------------------------------------------------------
+
+
+def bench_one(model: str, batch: int, steps: int, skip: set[str], *, repeat: int = 3,
+              ref_instances: int = 0, pool=None, nthread: int = 0, notes: list[str]):
+    """Measure every selected implementation at one batch size; returns the JSON row."""
+    from vacjax import provenance
+    from vacjax import reference as ref
+
+    cfg, setup, params, inst = build(model, batch, steps)
+    row: dict[str, Any] = {"batch": batch, "steps": steps, "model": model,
+                           "device": provenance.device()}
+    for key in ("physics_steps_per_s", "closed_loop_steps_per_s", "reference_steps_per_s",
+                "batch_peer_steps_per_s", "batch_physics_steps_per_s"):
+        row[key] = None
+    if "a" not in skip:
+        a = measure_physics(model, inst, steps, repeat)
+        row["physics_steps_per_s"] = a["steps_per_s"]
+        row["physics_compile_s"] = a["compile_s"]
+    if "b" not in skip:
+        b = measure_closed_loop(setup, params, inst, repeat)
+        row["closed_loop_steps_per_s"] = b["steps_per_s"]
+        row["compile_s"] = b["compile_s"]
+        row["diverged_frac"] = b["diverged_frac"]
+    law = ref.law_from_vacjax(setup, jax_tree_numpy(params))
+    insts = ref.instances_to_numpy(inst)
+    with np.errstate(all="ignore"):
+        if "c" not in skip:
+            count = min(batch, ref_instances or 4 * (os.cpu_count() or 1))
+            c = ref.run_reference_parallel(law, ref.take(insts, np.arange(count)), steps,
+                                           pool=pool)
+            row["reference_steps_per_s"] = c["steps_per_s"]
+            row["reference_instances"] = count
+            row["reference_processes"] = c["processes"]
+        if "d" not in skip:
+            d = ref.run_batch_peer(law, insts, steps, nthread)
+            row["batch_peer_steps_per_s"] = d["steps_per_s"]
+            row["batch_nthread"] = d["nthread"]
+        if "e" not in skip:
+            e = ref.run_batch_physics(model, insts, steps, nthread)
+            row["batch_physics_steps_per_s"] = e["steps_per_s"]
+            row["batch_nthread"] = e["nthread"]
+    b = row["closed_loop_steps_per_s"]
+    for name, key in (("ratio_physics", "physics_steps_per_s"),
+                      ("ratio_reference", "reference_steps_per_s"),
+                      ("ratio_batch_peer", "batch_peer_steps_per_s"),
+                      ("ratio_batch_physics", "batch_physics_steps_per_s")):
+        row[name] = b / row[key] if b and row[key] else None
+    row.setdefault("compile_s", None)
+    row["peak_rss_mb"] = _rss_mb()
+    return row
+
+
+def jax_tree_numpy(tree):
+    import jax
+
+    return jax.tree.map(np.asarray, tree)
+
+
+def _fmt(v, digits=3):
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        if abs(v) >= 1e6:
+            return f"{v / 1e6:.{digits}g}M"
+        if abs(v) >= 1e3:
+            return f"{v / 1e3:.{digits}g}k"
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+TABLE_COLUMNS = (
+    ("batch", "batch"),
+    ("physics_steps_per_s", "(a) mjx phys"),
+    ("closed_loop_steps_per_s", "(b) vacjax"),
+    ("reference_steps_per_s", "(c) ref 1-by-1"),
+    ("batch_peer_steps_per_s", "(d) batch+np"),
+    ("batch_physics_steps_per_s", "(e) batch phys"),
+    ("ratio_physics", "b/a"),
+    ("ratio_reference", "b/c"),
+    ("ratio_batch_peer", "b/d"),
+    ("compile_s", "compile s"),
+    ("peak_rss_mb", "RSS MB"),
+)
+
+
+def format_table(rows, columns=TABLE_COLUMNS) -> str:
+    head = [h for _, h in columns]
+    body = [[_fmt(r.get(k)) for k, _ in columns] for r in rows]
+    widths = [max(len(h), *(len(b[i]) for b in body)) if body else len(h)
+              for i, h in enumerate(head)]
+    line = lambda cells: "  ".join(c.rjust(w) for c, w in zip(cells, widths))
+    return "\n".join([line(head), line(["-" * w for w in widths])] + [line(b) for b in body])
+
+
+# ------------------------------------------------------------------------------------------
+# Scale curves (issue 6 item 3)
+# ------------------------------------------------------------------------------------------
+
+
+def scale_curves(model: str, batches, horizons, scale_batch: int, scale_steps: int,
+                 skip: set[str], repeat: int, nthread: int):
+    """Throughput of (a), (b) and (e) against batch (at ``scale_steps``) and against the horizon
+    (at ``scale_batch``). ``ns_per_step`` = 1e9 / steps_per_s: flat where cost grows linearly."""
+    curves = {"batch": [], "horizon": []}
+    sk = set(skip) | {"c", "d"}
+    for B in batches:
+        row = bench_one(model, B, scale_steps, sk, repeat=repeat, nthread=nthread, notes=[])
+        row["ns_per_step"] = 1e9 / row["closed_loop_steps_per_s"] if row[
+            "closed_loop_steps_per_s"] else None
+        curves["batch"].append(row)
+        print(format_table([row], SCALE_COLUMNS).splitlines()[-1] if len(curves["batch"]) > 1
+              else format_table([row], SCALE_COLUMNS), flush=True)
+    for i, n in enumerate(horizons):
+        row = bench_one(model, scale_batch, n, sk, repeat=repeat, nthread=nthread, notes=[])
+        row["ns_per_step"] = 1e9 / row["closed_loop_steps_per_s"] if row[
+            "closed_loop_steps_per_s"] else None
+        curves["horizon"].append(row)
+        print(format_table([row], HORIZON_COLUMNS) if i == 0
+              else format_table([row], HORIZON_COLUMNS).splitlines()[-1], flush=True)
+    return curves
+
+
+SCALE_COLUMNS = (
+    ("batch", "batch"), ("steps", "steps"),
+    ("physics_steps_per_s", "(a) mjx phys"), ("closed_loop_steps_per_s", "(b) vacjax"),
+    ("batch_physics_steps_per_s", "(e) batch phys"), ("ratio_physics", "b/a"),
+    ("ns_per_step", "ns/step (b)"), ("compile_s", "compile s"), ("peak_rss_mb", "RSS MB"),
+)
+HORIZON_COLUMNS = (("steps", "steps"),) + tuple(c for c in SCALE_COLUMNS if c[0] != "steps")
+
+
+# ------------------------------------------------------------------------------------------
+# Persistent compilation cache: first run vs cached (issue 6 item 6)
+# ------------------------------------------------------------------------------------------
+
+
+def compile_cache_times(model: str, batch: int, steps: int) -> dict[str, Any]:
+    """Run ``vacjax bench`` for (b) alone twice in fresh processes sharing a new, empty cache
+    directory: the first compiles, the second loads from the persistent cache."""
+    out: dict[str, Any] = {"model": model, "batch": batch, "steps": steps}
+    with tempfile.TemporaryDirectory(prefix="vacjax-cache-") as cache:
+        for label in ("first_run", "cached"):
+            js = pathlib.Path(cache) / f"{label}.json"
+            cmd = [sys.executable, "-m", "vacjax.cli", "--cache-dir", str(pathlib.Path(cache) / "jax"),
+                   "bench", "--model", model, "--batch", str(batch), "--steps", str(steps),
+                   "--skip", "a,c,d,e", "--repeat", "1", "--json", str(js), "--quiet"]
+            t0 = time.perf_counter()
+            subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+            wall = time.perf_counter() - t0
+            row = json.loads(js.read_text())["results"][0]
+            out[f"{label}_compile_s"] = row["compile_s"]
+            out[f"{label}_process_s"] = wall
+        entries = list((pathlib.Path(cache) / "jax").glob("*"))
+        out["cache_entries"] = len(entries)
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# CLI
+# ------------------------------------------------------------------------------------------
+
+
+def _int_list(text: str, flag: str) -> list[int]:
+    try:
+        vals = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        vals = []
+    if not vals or any(v < 1 for v in vals):
+        raise argparse.ArgumentTypeError(
+            f"{flag} {text!r}: expected comma-separated positive integers, e.g. 1,64,1024")
+    return vals
+
+
+def _skip(text: str) -> set[str]:
+    vals = {v.strip() for v in text.split(",") if v.strip()}
+    bad = vals - set(PEERS)
+    if bad:
+        raise argparse.ArgumentTypeError(
+            f"--skip {text!r}: unknown {sorted(bad)}; expected a comma-separated subset of "
+            f"{','.join(PEERS)}")
+    return vals
+
+
+def register(sub) -> None:
+    p = sub.add_parser("bench", help="benchmark vacjax against MJX physics, NumPy+MuJoCo C "
+                                     "references and mujoco.batch")
+    p.add_argument("--model", default="gen3_planar3", choices=sorted(MODEL_OVERRIDES))
+    p.add_argument("--batch", default=",".join(map(str, DEFAULT_BATCHES)),
+                   type=lambda s: _int_list(s, "--batch"), help="batch sizes, e.g. 1,64,1024,4096")
+    p.add_argument("--steps", type=int, default=1000, help="horizon in 1-ms steps")
+    p.add_argument("--json", default=None, metavar="FILE", help="write the results as JSON")
+    p.add_argument("--skip", default="", type=_skip,
+                   help="implementations to skip: a (mjx physics), b (vacjax), c (reference), "
+                        "d (mujoco.batch + NumPy), e (mujoco.batch physics)")
+    p.add_argument("--repeat", type=int, default=3, help="timed calls per measurement (best)")
+    p.add_argument("--ref-instances", type=int, default=0,
+                   help="instances (c) runs (default 4 per core; its rate is batch-independent)")
+    p.add_argument("--nthread", type=int, default=0, help="mujoco.batch threads (0: all cores)")
+    p.add_argument("--scale", action="store_true",
+                   help="print throughput against batch size and horizon instead")
+    p.add_argument("--max-batch", type=int, default=16384, help="largest batch of --scale")
+    p.add_argument("--scale-steps", type=int, default=200, help="horizon of the batch curve")
+    p.add_argument("--scale-batch", type=int, default=1024, help="batch of the horizon curve")
+    p.add_argument("--horizons", default="100,300,1000,3000",
+                   type=lambda s: _int_list(s, "--horizons"), help="horizons of the curve")
+    p.add_argument("--compile-cache", action="store_true",
+                   help="also measure first-run vs cached compile time (fresh processes)")
+    p.add_argument("--quiet", action="store_true", help="no table on stdout")
+    p.set_defaults(func=main)
+
+
+def main(args) -> int:
+    from vacjax import provenance
+    from vacjax import reference as ref
+
+    provenance.quiet_mujoco_warnings()
+    if args.steps < 2:
+        print(f"vacjax bench: --steps {args.steps}: expected an integer >= 2", file=sys.stderr)
+        return 2
+    if args.json:
+        target = pathlib.Path(args.json)
+        if target.parent and not target.parent.exists():
+            print(f"vacjax bench: --json {args.json!r}: directory {str(target.parent)!r} does "
+                  "not exist", file=sys.stderr)
+            return 2
+    skip = set(args.skip)
+    notes: list[str] = []
+    if not ref.batch_available():
+        gone = {"d", "e"} - skip
+        if gone:
+            notes.append("mujoco.batch is not available in this mujoco build: (d) and (e) skipped")
+        skip |= {"d", "e"}
+    bench_config(args.model, args.steps)  # validate before any work
+    doc: dict[str, Any] = {
+        "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "model": args.model, "scenario": SCENARIO, "overrides": LAW_OVERRIDES,
+        "random": DIST, "steps": args.steps, "cpu_count": os.cpu_count(),
+        **provenance.provenance(), "notes": notes,
+    }
+    header = (f"vacjax bench: {args.model}, {SCENARIO} + filter lowpass_psmf, {args.steps} steps, "
+              f"device {doc['device']}, {doc['date']}")
+    if not args.quiet:
+        print(header, flush=True)
+        for n in notes:
+            print(f"  note: {n}")
+
+    def write():
+        if args.json:
+            pathlib.Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
+
+    if args.scale:
+        batches, B = [], 1
+        while B <= args.max_batch:
+            batches.append(B)
+            B *= 4
+        if batches[-1] != args.max_batch:
+            batches.append(args.max_batch)
+        doc["scale"] = scale_curves(args.model, batches, args.horizons, args.scale_batch,
+                                    args.scale_steps, skip, args.repeat, args.nthread)
+        write()
+        return 0
+
+    pool = None
+    processes = min(os.cpu_count() or 1, args.ref_instances or os.cpu_count() or 1)
+    if "c" not in skip and processes > 1:
+        pool = ref.make_pool(processes)  # started once, outside every timing
+    rows = []
+    doc["results"] = rows
+    try:
+        for B in args.batch:
+            row = bench_one(args.model, B, args.steps, skip, repeat=args.repeat,
+                            ref_instances=args.ref_instances, pool=pool, nthread=args.nthread,
+                            notes=notes)
+            rows.append(row)
+            write()  # keep what is measured if a later batch fails
+            if not args.quiet:
+                print(format_table([row]) if len(rows) == 1
+                      else format_table([row]).splitlines()[-1], flush=True)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+    if args.compile_cache:
+        cc = compile_cache_times(args.model, args.batch[0], args.steps)
+        doc["compile_cache"] = cc
+        write()
+        if not args.quiet:
+            print(f"persistent compilation cache ({args.model}, batch {cc['batch']}): first run "
+                  f"{cc['first_run_compile_s']:.1f} s, cached {cc['cached_compile_s']:.1f} s "
+                  f"(process {cc['first_run_process_s']:.1f} s vs {cc['cached_process_s']:.1f} s)")
+    return 0
