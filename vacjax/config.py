@@ -151,6 +151,24 @@ SCHEMA: dict[str, Key] = {
 
 SECTIONS = ("sim", "plant", "admittance", "reference", "controller", "force", "metrics")
 
+# Units of the swept keys (translational axes; the ``_rot`` keys are in rad, N·m, kg·m²).
+UNITS: dict[str, str] = {
+    "sim.dt": "s", "sim.duration": "s",
+    "plant.true_masses": "kg", "plant.model_masses": "kg", "plant.mass_error_scale": "1",
+    "plant.ft_noise_std": "N", "plant.ft_bias": "N", "plant.acc_noise_std": "m/s²",
+    "plant.torque_limit_scale": "1",
+    "admittance.M": "kg", "admittance.f_n": "N", "admittance.xdot_max": "m/s",
+    "admittance.xdot_min": "m/s", "admittance.K_c": "N/m", "admittance.gamma": "1/m",
+    "admittance.mu": "1",
+    "reference.amplitude": "m", "reference.freq": "Hz",
+    "controller.K": "N", "controller.phi": "m/s", "controller.lam": "1/s",
+    "controller.Lambda": "1/s", "controller.Q": "1", "controller.filter_fc": "Hz",
+    "controller.psmf_R": "m/s⁴", "controller.delta_H": "kg", "controller.delta_S": "N",
+    "controller.delta_G": "N", "controller.delta": "N", "controller.eta": "N",
+    "controller.delta_scale": "1", "controller.bound_f_max": "N",
+    "force.scale": "1", "metrics.transient": "s",
+}
+
 
 # --------------------------------------------------------------------------------------------
 # Resolved, frozen config
