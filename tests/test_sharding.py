@@ -97,3 +97,37 @@ def test_two_processes_equal_one(reference, tmp_path):
     ds = sweep.open_store(store).load()
     for m in spec.metrics:  # one device per process: the very same program, the same bits
         np.testing.assert_array_equal(ds[m].values, ref[m].values, err_msg=m)
+
+
+# Tuning: the training batch is sharded over the devices (GSPMD), so the loss mean becomes an
+# all-reduce whose summation order differs from one device; over a few adam steps that moves the
+# parameters by a few float32 ulps of their updates.
+TUNE_RTOL = 1e-4
+
+
+@pytest.mark.slow
+def test_tuning_on_two_devices_equals_one(tmp_path):
+    import tomllib
+
+    tiny = ROOT / "sweeps" / "tune_tiny.toml"
+    outs = {}
+    for n in (1, 2):
+        env = dict(os.environ)
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n}"
+        out = tmp_path / f"tune{n}"
+        proc = subprocess.run(
+            [sys.executable, "-m", "vacjax.cli", "tune", str(tiny), "--out", str(out), "--no-progress"],
+            env=env, cwd=ROOT, capture_output=True, text=True, timeout=TIMEOUT_S,
+        )
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        outs[n] = tomllib.loads((out / "gains.toml").read_text())
+    flat = lambda d: {f"{s}.{k}": v for s, t in d.items() if isinstance(t, dict) for k, v in t.items()}
+    a, b = flat(outs[1]), flat(outs[2])
+    assert a.keys() == b.keys() and a
+    rel = {k: float(np.max(np.abs(np.asarray(b[k], float) - np.asarray(a[k], float))
+                        / np.maximum(np.abs(np.asarray(a[k], float)), 1e-12))) for k in a}
+    # λ, Q and f_c carry the loss's real gradient; the δ bounds are inert inside the variable
+    # layer (gradient ~1e-8), so adam's normalised step follows rounding noise there.
+    for k in ("controller.lam", "controller.Q", "controller.filter_fc"):
+        assert rel[k] < TUNE_RTOL, (k, rel)
+    # (δ_H and δ move by up to a few % between device counts: not compared.)

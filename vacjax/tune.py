@@ -72,6 +72,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vacjax import assemble, config as config_lib, metrics as met, provenance, randomize, rollout
+from vacjax import sharding
 from vacjax.config import ConfigError
 
 # --------------------------------------------------------------------------------------------
@@ -646,7 +647,8 @@ def training_batch(spec: TuneSpec, step: int):
     or a fresh one from (train.seed, step) — either way a function of (seed, step) alone."""
     cell = step if spec.train["resample"] else 0
     keys = randomize.cell_keys(int(spec.train["seed"]), cell, np.arange(spec.train["batch"]))
-    return randomize.draw_batch(spec.cfg, spec.dist, keys)
+    # data-parallel over all local devices (GSPMD partitions the vmapped loss; see sharding.py)
+    return sharding.shard_batch(randomize.draw_batch(spec.cfg, spec.dist, keys))
 
 
 def train(spec: TuneSpec, out: str | os.PathLike, *, stop_after: int | None = None,
@@ -848,7 +850,7 @@ def evaluate(spec: TuneSpec, cfg_tuned: config_lib.Config) -> dict:
     setup = assemble.setup_from_config(cfg0, record_every=0)
     setup = dataclasses.replace(setup, noisy=randomize.is_noisy(cfg0, spec.heldout_dist))
     keys = randomize.cell_keys(int(spec.heldout["seed"]), 0, np.arange(spec.heldout["batch"]))
-    inst = randomize.draw_batch(cfg0, spec.heldout_dist, keys)
+    inst = sharding.shard_batch(randomize.draw_batch(cfg0, spec.heldout_dist, keys))
     in_axes = rollout.all_batched(inst)
     result = {"heldout": {"seed": spec.heldout["seed"], "batch": spec.heldout["batch"],
                           "duration_s": duration, "distribution": spec.heldout_dist},
