@@ -361,7 +361,31 @@ def bytes_per_instance(setup, cfg) -> int:
     return WORKSPACE_FACTOR * carry_bytes(setup, cfg) + 4096  # + inputs and outputs
 
 
-def make_plan(spec: Spec, chunk: int | None = None, memory_mb: float = DEFAULT_MEMORY_MB,
+def available_memory_mb(fraction: float = 0.25) -> float:
+    """A working-memory budget from what this machine has: ``fraction`` of the first local
+    device's free memory (GPU: the allocator's limit minus what is in use; CPU: the kernel's
+    MemAvailable). Falls back to DEFAULT_MEMORY_MB when neither can be read."""
+    import jax
+
+    dev = jax.local_devices()[0]
+    try:
+        stats = dev.memory_stats() or {}
+    except Exception:  # noqa: BLE001 - backends without memory stats
+        stats = {}
+    if stats.get("bytes_limit"):
+        free = stats["bytes_limit"] - stats.get("bytes_in_use", 0)
+        return max(fraction * free / 2**20, 64.0)
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return max(fraction * int(line.split()[1]) / 1024, 64.0)
+    except OSError:
+        pass
+    return float(DEFAULT_MEMORY_MB)
+
+
+def make_plan(spec: Spec, chunk: int | None = None, memory_mb: float | None = None,
               n_devices: int | None = None) -> Plan:
     import jax
 
@@ -384,9 +408,12 @@ def make_plan(spec: Spec, chunk: int | None = None, memory_mb: float = DEFAULT_M
     n_dev = n_devices or jax.local_device_count()
     c = chunk or spec.chunk
     if not c:
+        memory_mb = available_memory_mb() if memory_mb is None else memory_mb
         bpi = max(bytes_per_instance(setups[0], configs[0]), 1)
         c = int(memory_mb * 2**20 // bpi)
-        c = max(1, min(c, MAX_AUTO_CHUNK, spec.instances))
+        # CPU throughput is flat beyond ~2k instances (bench --scale); a GPU wants 64k+
+        cap = MAX_AUTO_CHUNK if jax.default_backend() == "cpu" else 1 << 18
+        c = max(1, min(c, cap, spec.instances))
     return Plan(spec, configs, setups, group_of_cell, c, n_dev)
 
 
@@ -626,7 +653,7 @@ def run_sweep(
     store: str | os.PathLike,
     *,
     chunk: int | None = None,
-    memory_mb: float = DEFAULT_MEMORY_MB,
+    memory_mb: float | None = None,
     cells: Sequence[int] | None = None,
     fail_after_chunks: int | None = None,
     progress: bool = True,
@@ -803,8 +830,10 @@ def register(sub) -> None:
     p.add_argument("--dry-run", action="store_true",
                    help="print the grid, instance count, time and memory estimates; run nothing")
     p.add_argument("--chunk", type=int, default=None, help="instances per vmapped chunk")
-    p.add_argument("--memory-budget", type=float, default=DEFAULT_MEMORY_MB, metavar="MB",
-                   help="working memory per chunk used to size chunks (default %(default)s MB)")
+    p.add_argument("--memory-budget", type=float, default=None, metavar="MB",
+                   help="working memory per chunk used to size chunks (default: a quarter of "
+                        "the free memory of the device — MemAvailable on a CPU, the allocator's "
+                        "free bytes on a GPU)")
     p.add_argument("--instances", type=int, default=None, help="override sweep.instances")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a base config key (part of the spec: changes its hash)")
