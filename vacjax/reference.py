@@ -180,8 +180,11 @@ def _rotation_vector(R):
     return factor[..., None] * w
 
 
-def task_position(law: Law, pos, R):
-    """Task coordinates (vacjax.plant.task_position): positions; planar yaw or rotation vector."""
+def task_position(law: Law, pos, R, R_ref=None):
+    """Task coordinates (vacjax.plant.task_position): positions; planar yaw, or for the spatial
+    arm the orientation error log(R R_refᵀ) from the handle's orientation at t = 0."""
+    if R_ref is not None and law.n >= 6:
+        R = R @ np.swapaxes(R_ref, -1, -2)
     parts = []
     rot = _rotation_vector(R) if law.n >= 6 else None
     for a in law.axes:
@@ -369,7 +372,9 @@ def law_step(law: Law, st: LawState, inst, q, qvel, qacc_prev, x, J, Jdq, H_hat,
     if nv > law.n:
         Jbar = np.linalg.solve(H_hat, JT) @ H_w
         N_T = _eye(nv) - JT @ _T(Jbar)
-        tau = tau + _mv(N_T, -p["posture_kp"] * (q - inst["q0"]) - p["posture_kd"] * qvel)
+        # gravity-compensated self-motion, as rollout.step: Nᵀ(b̂ − kp(q − q0) − kd q̇)
+        tau_0 = bias_hat - p["posture_kp"] * (q - inst["q0"]) - p["posture_kd"] * qvel
+        tau = tau + _mv(N_T, tau_0)
     lim = p["torque_limit"]
     tau = np.where(lim > 0, _clip(tau, -lim, lim), tau)
 
@@ -446,7 +451,9 @@ def run_reference(law: Law, inst: dict[str, np.ndarray], n_steps: int, record: b
         J = np.concatenate([jacp, jacr])[rows]
         Jdq = np.concatenate([jdp, jdr])[rows] @ d.qvel
         R = d.site_xmat[site].reshape(3, 3)
-        x = task_position(law, point, R)
+        if k == 0:
+            R0 = R.copy()
+        x = task_position(law, point, R, R0)
         # believed model at the measured state: only the stages H and C q̇ + G need
         dh.qpos[:] = d.qpos
         dh.qvel[:] = d.qvel
@@ -648,7 +655,9 @@ class BatchPeer:
         mb.bind("qvel")[:] = qvel
         mb.forward(stage=mujoco.mjtStage.mjSTAGE_VEL)
         J, Jdq, point, R = self._jacobians(qvel)
-        x = task_position(self.law, point, R)
+        if self.st is None:
+            self.R0 = R.copy()
+        x = task_position(self.law, point, R, self.R0)
         H_hat = self._dense_M(mb.bind("M"))
         bias_hat = mb.bind("qfrc_bias")
         if self.st is None:
