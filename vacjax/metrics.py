@@ -10,7 +10,8 @@ velocity and position errors use the translational axes, as a Euclidean norm):
 * ``vel_rmse``, ``vel_max_abs``, ``vel_p95_abs`` — ‖ẋ − ẋ_c‖ (m/s): RMS, max, 95th percentile
   (the seed's Fig. 17; the percentile from a 256-bin log histogram over [1e-7, 10] m/s, so it is
   exact to a bin, ±3.2 % relative).
-* ``pos_rmse`` — RMS of ‖x − x_c‖ (m); ``ref_pos_rmse`` — RMS of ‖x_c − x_r‖ (following).
+* ``pos_rmse`` — RMS of ‖x − x_c‖ (m); ``ref_pos_rmse`` — RMS of ‖x_c − x_r‖ (following; 0 in
+  leading, which has no reference).
 * ``admittance_residual_rms`` — RMS of ‖M_d(ẍ − ẍ_r) + D_d(ẋ − ẋ_r) + K_d(x − x_r) − f_h‖ (N):
   how far the *actual* motion is from realising the desired admittance.
 * ``chatter_tv`` — total variation of the control per second, Σ_k Σ_i |u_{k+1,i} − u_{k,i}| / T

@@ -323,7 +323,11 @@ def step(setup: Setup, params: Params, inst: Instance, state: SimState):
     e = jnp.linalg.norm(jnp.where(trans, xdot - state.xdot_c, 0.0))
     e = jnp.where(live, e, 0.0)
     pos_e = jnp.linalg.norm(jnp.where(trans, x - state.x_c, 0.0))
-    ref_e = jnp.linalg.norm(jnp.where(trans, state.x_c - ref.x, 0.0))
+    # x_c − x_r is defined in human-following only (leading has no reference): 0 there
+    if setup.mode == "following":
+        ref_e = jnp.linalg.norm(jnp.where(trans, state.x_c - ref.x, 0.0))
+    else:
+        ref_e = jnp.zeros((), dtype)
     residual = params.M * (xdd_true - ref.xddot) + D * (xdot - ref.xdot) + K_d * (x - ref.x) - f_true
     res = jnp.linalg.norm(jnp.where(trans, residual, 0.0))
     u_t = jnp.where(live, u[trans], 0.0)
