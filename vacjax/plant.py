@@ -30,6 +30,7 @@ from mujoco import mjx
 from mujoco.mjx._src import math as mjx_math
 
 from vacjax import linalg
+from vacjax.linalg import matmul as mm
 from vacjax import models as _models
 from vacjax.models import ModelSpec
 
@@ -255,10 +256,10 @@ def state_terms(
     full = jnp.concatenate([jacp.T, jacr.T], axis=0)  # (6, nv)
     full_dot = jnp.concatenate([jdp.T, jdr.T], axis=0)
     J = jnp.stack([full[r] for r in plant.spec.rows])  # static rows: slices, not a gather
-    Jdot_qdot = jnp.stack([full_dot[r] for r in plant.spec.rows]) @ qvel
+    Jdot_qdot = mm(jnp.stack([full_dot[r] for r in plant.spec.rows]), qvel)
     R = d.site_xmat[plant.site_id].reshape(3, 3)
     x = task_position(plant.spec, point, R, R_ref)
-    kin = Kinematics(x=x, xdot=J @ qvel, J=J, Jdot_qdot=Jdot_qdot, R=R)
+    kin = Kinematics(x=x, xdot=mm(J, qvel), J=J, Jdot_qdot=Jdot_qdot, R=R)
 
     # --- H(q) and C q̇ + G, decomposed per body (linear in each body's spatial inertia) -------
     # M = Σ_b s_b M_b with M_b[i, j] = mask[b,i] mask[b,j] cdof_i·(I_b cdof_j)   (CRBA)
@@ -314,19 +315,19 @@ def dls_damping(J: jax.Array, threshold: float, k0: float) -> jax.Array:
     """k² of the damped least-squares inverse: 0 above the manipulability threshold w₀,
     k₀²(1 − w/w₀)² below it (Nakamura; Buss, 'Introduction to inverse kinematics with Jacobian
     transpose, pseudoinverse and damped least squares methods', 2004). w = √det(J Jᵀ)."""
-    w = safe_sqrt(linalg.spd_det(J @ J.T))
+    w = safe_sqrt(linalg.spd_det(mm(J, J.T)))
     ratio = jnp.where(threshold > 0, w / jnp.maximum(threshold, 1e-30), 1.0)
     return jnp.where(ratio < 1.0, (k0 * (1.0 - ratio)) ** 2, 0.0)
 
 
 def manipulability(J: jax.Array) -> jax.Array:
-    return safe_sqrt(linalg.spd_det(J @ J.T))
+    return safe_sqrt(linalg.spd_det(mm(J, J.T)))
 
 
 def dls_inverse(J: jax.Array, k2: jax.Array) -> jax.Array:
     """J# = Jᵀ (J Jᵀ + k² I)⁻¹ — equals J⁻¹ for square, well-conditioned J when k² = 0."""
     n = J.shape[0]
-    A = J @ J.T + k2 * jnp.eye(n, dtype=J.dtype)
+    A = mm(J, J.T) + k2 * jnp.eye(n, dtype=J.dtype)
     return linalg.spd_solve(A, J).T
 
 
@@ -347,16 +348,16 @@ def task_dynamics(
     """Task-space dynamics from joint-space terms. ``form`` is static ('inverse'|'operational')."""
     if form == "inverse":
         Jp = dls_inverse(J, k2)
-        H_w = Jp.T @ dyn.H @ Jp
-        SG_w = Jp.T @ dyn.bias - H_w @ Jdot_qdot
+        H_w = mm(mm(Jp.T, dyn.H), Jp)
+        SG_w = mm(Jp.T, dyn.bias) - mm(H_w, Jdot_qdot)
     elif form == "operational":
         Hinv_Jt = linalg.spd_solve(dyn.H, J.T)  # (nv, n)
         Hinv_b = linalg.spd_solve(dyn.H, dyn.bias)
         n = J.shape[0]
-        Lambda_inv = J @ Hinv_Jt + k2 * jnp.eye(n, dtype=J.dtype)
+        Lambda_inv = mm(J, Hinv_Jt) + k2 * jnp.eye(n, dtype=J.dtype)
         H_w = linalg.spd_inverse(Lambda_inv)
         H_w = 0.5 * (H_w + H_w.T)
-        SG_w = H_w @ (J @ Hinv_b - Jdot_qdot)
+        SG_w = mm(H_w, mm(J, Hinv_b) - Jdot_qdot)
     else:  # pragma: no cover
         raise ValueError(f"unknown dynamics form {form!r}")
     return TaskDynamics(H_w=H_w, SG_w=SG_w)
@@ -365,9 +366,9 @@ def task_dynamics(
 def null_space_projector(dyn: JointDynamics, J: jax.Array, H_w: jax.Array) -> jax.Array:
     """Dynamically consistent null-space projector Nᵀ = I − Jᵀ J̄ᵀ, J̄ = H⁻¹ Jᵀ Λ (Khatib 1987):
     a torque Nᵀ τ₀ produces no task-space acceleration."""
-    Jbar = linalg.spd_solve(dyn.H, J.T) @ H_w  # (nv, n)
+    Jbar = mm(linalg.spd_solve(dyn.H, J.T), H_w)  # (nv, n)
     nv = J.shape[1]
-    return jnp.eye(nv, dtype=J.dtype) - J.T @ Jbar.T
+    return jnp.eye(nv, dtype=J.dtype) - mm(J.T, Jbar.T)
 
 
 def forward_dynamics(dyn: JointDynamics, tau: jax.Array) -> jax.Array:

@@ -25,6 +25,7 @@ import numpy as np
 
 from vacjax import admittance as adm
 from vacjax import filters, forces
+from vacjax.linalg import matmul as mm
 from vacjax import metrics as met
 from vacjax import plant as plant_lib
 from vacjax import sliding
@@ -202,7 +203,7 @@ def step(setup: Setup, params: Params, inst: Instance, state: SimState):
 
     # --- sensors: F/T (f_h + bias + noise), accelerometer (true ẍ + noise) -----------------
     f_true = inst.force_scale * forces.evaluate(inst.profile, t).astype(dtype)
-    xdd_true_prev = J @ state.qacc + kin.Jdot_qdot
+    xdd_true_prev = mm(J, state.qacc) + kin.Jdot_qdot
     f_meas = f_true + inst.ft_bias
     xdd_meas = xdd_true_prev
     if setup.noisy:
@@ -276,32 +277,32 @@ def step(setup: Setup, params: Params, inst: Instance, state: SimState):
         filt_s, xdd_s_f = filters.accel_filter_step(
             fs0, xdd_s, params.filter_fc, params.psmf_R, dt, setup.filter
         )
-        u_afc = -td_hat.H_w @ (params.Q * (xdd_meas_f - xdd_s_f))
+        u_afc = -mm(td_hat.H_w, params.Q * (xdd_meas_f - xdd_s_f))
     else:
         filt_meas, filt_s = state.filt_meas, state.filt_s
         xdd_meas_f, xdd_s_f = xdd_meas, xdd_s
         u_afc = jnp.zeros_like(x)
 
     # --- control law (eq. 30 / 52) and joint torque -----------------------------------------
-    u = td_hat.H_w @ surf.a_ref + td_hat.SG_w - f_meas - K_eff * s_sigma + u_afc
-    tau_cmd = J.T @ u
+    u = mm(td_hat.H_w, surf.a_ref) + td_hat.SG_w - f_meas - K_eff * s_sigma + u_afc
+    tau_cmd = mm(J.T, u)
     if p.nv > p.n:  # redundant arm: dynamically consistent null-space posture torque
         # Jᵀ(μ̂ + p̂) compensates only the task-consistent part Jᵀ J̄ᵀ b̂ of C q̇ + G; adding Nᵀ b̂
         # makes the total bias compensation b̂ (gravity included), so the self-motion sees only
         # the posture torque. Nᵀ τ₀ never accelerates the task (J H⁻¹ Nᵀ = 0, Khatib 1987).
         N_T = plant_lib.null_space_projector(dyn_hat, J, td_hat.H_w)
         tau_0 = dyn_hat.bias - params.posture_kp * (qpos - inst.q0) - params.posture_kd * qvel
-        tau_cmd = tau_cmd + N_T @ tau_0
+        tau_cmd = tau_cmd + mm(N_T, tau_0)
     limit = params.torque_limit
     tau = jnp.where(limit > 0, jnp.clip(tau_cmd, -limit, limit), tau_cmd)
 
     # --- plant: human wrench at the handle (qfrc = Jᵀ f_h), semi-implicit Euler ------------
-    qacc = plant_lib.forward_dynamics(dyn_true, tau + J.T @ f_true)
+    qacc = plant_lib.forward_dynamics(dyn_true, tau + mm(J.T, f_true))
     qpos_n, qvel_n = plant_lib.euler(qpos, qvel, qacc, dt)
     xdot_c_n = state.xdot_c + dt * xdd_c
     x_c_n = state.x_c + dt * xdot_c_n
     xdot_s_n = state.xdot_s + dt * xdd_s
-    xdd_true = J @ qacc + kin.Jdot_qdot
+    xdd_true = mm(J, qacc) + kin.Jdot_qdot
 
     # --- divergence: NaN or runaway freezes the instance and flags it -----------------------
     new = (qpos_n, qvel_n, qacc, x_c_n, xdot_c_n, K_d, xdot_s_n, phi_next, filt_meas, filt_s)
@@ -336,12 +337,12 @@ def step(setup: Setup, params: Params, inst: Instance, state: SimState):
     hp = b0 * u_t + z1
     hp_state = jnp.stack([b1 * u_t - a1 * hp + z2, b2 * u_t - a2 * hp])
     in_layer = jnp.all(jnp.abs(sigma) <= phi)
-    V = 0.5 * sigma @ td_true.H_w @ sigma
+    V = 0.5 * jnp.sum(sigma * mm(td_true.H_w, sigma))
     Vdot = (V - state.V_prev) / dt
     viol = state.outside_prev & (Vdot > -jnp.sum(params.eta * jnp.abs(state.sigma_prev)))
     dH = td_hat.H_w - td_true.H_w
     dSG = td_hat.SG_w - td_true.SG_w
-    K_req = jnp.abs(dH @ xdd_s + dSG) + params.eta
+    K_req = jnp.abs(mm(dH, xdd_s) + dSG) + params.eta
     ratio = jnp.min(jnp.where(trans, K_eff / jnp.maximum(K_req, 1e-9), jnp.inf))
     speed_over = jnp.max(jnp.where(trans, jnp.abs(xdot) - params.xdot_max, -jnp.inf))
     saturated = jnp.any((limit > 0) & (jnp.abs(tau_cmd) >= limit))
