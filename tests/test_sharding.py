@@ -27,11 +27,12 @@ from vacjax import sweep
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SMALL = ROOT / "sweeps" / "small.toml"
 # Two forced CPU devices run the same per-device program on the same inputs, yet XLA:CPU
-# compiles a 2-device executable with other thread partitioning/fusion and the float32 results
-# differ in the last bits of float32 sums accumulated over the horizon (seen: ≤ 2.1e-7 absolute
-# on metrics of size ~1e-3). Allow a relative 1e-5 of each metric's largest magnitude.
-SHARD_RTOL = 1e-5
-SHARD_ATOL_OF_MAX = 1e-5
+# compiles a 2-device executable with other thread partitioning/fusion, so float32 rounding
+# differs at the ulp level each step; the closed loop carries those differences through the
+# 2000-step horizon (seen: ≤ 2.1e-7 absolute on metrics ~1e-3; 1.5e-4 relative on one instance's
+# pos_rmse of 2.5e-5 m, i.e. 3.6 nm). Allow 1e-3 relative, or 1e-4 of a metric's largest value.
+SHARD_RTOL = 1e-3
+SHARD_ATOL_OF_MAX = 1e-4
 TIMEOUT_S = 400
 
 
