@@ -272,7 +272,9 @@ def parse_spec(tree: Mapping[str, Any], source: str = "", name: str = "sweep",
 
 
 def load_spec(path: str | os.PathLike, overrides: Sequence[str] = (),
-              instances: int | None = None) -> Spec:
+              instances: int | None = None, config_files: Sequence[str] = ()) -> Spec:
+    """Read and validate a sweep spec. ``config_files`` (e.g. a tuned ``gains.toml``) are layered
+    over the spec's ``[config]`` — and become part of the spec (its text and hash)."""
     path = pathlib.Path(path)
     if not path.exists():
         raise SweepError(f"sweep spec {str(path)!r}: file not found")
@@ -281,6 +283,10 @@ def load_spec(path: str | os.PathLike, overrides: Sequence[str] = (),
         tree = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SweepError(f"sweep spec {str(path)!r}: not valid TOML ({e})") from None
+    for f in config_files:
+        layer = config_lib.load_toml(f)  # flat section.key mapping; raises ConfigError
+        tree["config"] = {**config_lib.flatten(dict(tree.get("config", {}))), **layer}
+        text += f"\n# --config {f}\n" + pathlib.Path(f).read_text()
     if instances is not None:
         tree.setdefault("sweep", {})["instances"] = instances
     return parse_spec(tree, source=text, name=path.stem, overrides=overrides)
@@ -835,6 +841,9 @@ def register(sub) -> None:
                         "the free memory of the device — MemAvailable on a CPU, the allocator's "
                         "free bytes on a GPU)")
     p.add_argument("--instances", type=int, default=None, help="override sweep.instances")
+    p.add_argument("--config", action="append", default=[], metavar="FILE",
+                   help="TOML layered over the spec's [config], e.g. a tuned gains.toml "
+                        "(part of the spec: changes its hash)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a base config key (part of the spec: changes its hash)")
     p.add_argument("--cells", default=None, help="only these flat cell indices (comma-separated)")
@@ -852,7 +861,8 @@ def register(sub) -> None:
 
 
 def main(args) -> int:
-    spec = load_spec(args.spec, overrides=args.set, instances=args.instances)
+    spec = load_spec(args.spec, overrides=args.set, instances=args.instances,
+                     config_files=args.config)
     cells = _select_cells(spec, args.cells, args.where)
     if args.dry_run:
         plan = make_plan(spec, chunk=args.chunk, memory_mb=args.memory_budget)
