@@ -60,7 +60,6 @@ class Setup:
     vel_runaway: float = 5.0
     qdot_runaway: float = 50.0
     noisy: bool = False  # draw sensor noise (skipped entirely when False)
-    checkpoint_every: int = 0  # >0: jax.checkpoint over segments of this many steps (tuning)
 
 
 @pytree_dataclass
@@ -425,19 +424,6 @@ def run(setup: Setup, params: Params, inst: Instance) -> tuple[dict, dict | None
         state, traj = jax.lax.scan(outer, state, None, length=n_outer)
         if rem:
             state, _ = _scan_steps(setup, params, inst, state, rem, False)
-    elif setup.checkpoint_every > 0:
-        seg = setup.checkpoint_every
-        n_outer, rem = divmod(setup.n_steps, seg)
-
-        @jax.checkpoint
-        def segment(s):
-            s, _ = _scan_steps(setup, params, inst, s, seg, False)
-            return s
-
-        state, _ = jax.lax.scan(lambda s, _: (segment(s), None), state, None, length=n_outer)
-        if rem:
-            state, _ = _scan_steps(setup, params, inst, state, rem, False)
-        traj = None
     else:
         state, _ = _scan_steps(setup, params, inst, state, setup.n_steps, False)
         traj = None
