@@ -27,7 +27,6 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
-from mujoco.mjx._src import math as mjx_math
 
 from vacjax import linalg
 from vacjax.linalg import matmul as mm
@@ -262,42 +261,111 @@ def state_terms(
     kin = Kinematics(x=x, xdot=mm(J, qvel), J=J, Jdot_qdot=Jdot_qdot, R=R)
 
     # --- H(q) and C q̇ + G, decomposed per body (linear in each body's spatial inertia) -------
-    # M = Σ_b s_b M_b with M_b[i, j] = mask[b,i] mask[b,j] cdof_i·(I_b cdof_j)   (CRBA)
-    # bias = Σ_b s_b G_b with G_b[j] = mask[b,j] cdof_j·(I_b a_b + v_b ×* I_b v_b)  (RNEA)
-    # a_b (bias acceleration incl. gravity) and v_b do not depend on mass, so the mass-
-    # independent per-body terms are built once and every mass hypothesis is a weighted sum.
-    cinert = d._impl.cinert  # (nbody, 10) at the compiled masses
-    IC = _inert_mul(cinert, jnp.broadcast_to(cdof, (cinert.shape[0],) + cdof.shape))
-    M_body = jnp.einsum("ia,bja->bij", cdof, IC) * mask[:, :, None] * mask[:, None, :]
-    if m.opt.disableflags & mjx.DisableBit.GRAVITY:
-        base = jnp.zeros((6,), dtype)
-    else:
-        base = jnp.concatenate([jnp.zeros((3,), dtype), -jnp.asarray(m.opt.gravity, dtype)])
-    cacc = base + mask @ (cdof_dot * qvel[:, None])  # (nbody, 6)
-    Ia = _inert_mul(cinert, cacc[:, None])[:, 0]
-    Iv = _inert_mul(cinert, cvel[:, None])[:, 0]
-    frc = Ia + jax.vmap(mjx_math.motion_cross_force)(cvel, Iv)
-    G_body = mask * (frc @ cdof.T)  # (nbody, nv)
-    scale = plant.body_scale(link_scales)  # (k, nbody)
-    H = jnp.einsum("kb,bij->kij", scale, M_body) + jnp.diag(jnp.asarray(m.dof_armature, dtype))
-    bias = scale @ G_body
-    dyns = tuple(JointDynamics(H=H[i], bias=bias[i]) for i in range(link_scales.shape[0]))
+    dyns = joint_dynamics(plant, d, qvel, link_scales)
     return kin, dyns, d
 
 
-def _inert_mul(cinert: jax.Array, v: jax.Array) -> jax.Array:
-    """Spatial inertia (nbody, 10) times motions (nbody, k, 6) → forces (nbody, k, 6)
-    (MJX's ``math.inert_mul``, batched)."""
-    c = [cinert[:, i] for i in range(6)]  # static columns: no gather
-    inr = jnp.stack(
-        [jnp.stack([c[0], c[3], c[4]], -1), jnp.stack([c[3], c[1], c[5]], -1),
-         jnp.stack([c[4], c[5], c[2]], -1)], -2
-    )  # (nbody, 3, 3), cinert's inertia order
-    pos = cinert[:, None, 6:9]
-    mass = cinert[:, None, 9:10]
-    ang = jnp.einsum("bxy,bky->bkx", inr, v[..., :3]) + jnp.cross(pos, v[..., 3:])
-    lin = mass * v[..., 3:] - jnp.cross(pos, v[..., :3])
-    return jnp.concatenate([ang, lin], axis=-1)
+def joint_dynamics(
+    plant: Plant, d: mjx.Data, qvel: jax.Array, link_scales: jax.Array
+) -> tuple[JointDynamics, ...]:
+    """H(q) and C(q, q̇) q̇ + G(q) for each row of ``link_scales`` from one set of frames.
+
+    With I_b body b's spatial inertia at the compiled masses (``cinert``) and s_b its scale:
+
+        H = Σ_b s_b H_b,   H_b[i, j] = mask[b,i] mask[b,j] cdof_i · (I_b cdof_j)        (CRBA)
+        bias = Σ_b s_b G_b,  G_b[j] = mask[b,j] cdof_j · (I_b a_b + v_b ×* I_b v_b)      (RNEA)
+
+    where a_b (bias acceleration, gravity included) and v_b (``cvel``) do not depend on mass, so
+    the per-body terms are built once and every mass hypothesis is a weighted sum of them. The
+    dof masks are static, so the sums run over exactly the nonzero (body, dof) pairs, written as
+    scalar expressions over the entries (as in :mod:`vacjax.linalg`): under ``vmap`` XLA fuses
+    them into a few elementwise loops, where batched einsums over 3×6 blocks lower to one tiny
+    dot per instance (≈ 2× slower for the whole step on XLA:CPU).
+    """
+    m = plant.mjx_model
+    nv = plant.nv
+    mask = plant.body_dof_mask > 0
+    cdof = [[d.cdof[j, a] for a in range(6)] for j in range(nv)]
+    cdof_dot = [[d.cdof_dot[j, a] for a in range(6)] for j in range(nv)]
+    qv = [qvel[j] for j in range(nv)]
+    if m.opt.disableflags & mjx.DisableBit.GRAVITY:
+        gravity = np.zeros(3)
+    else:
+        gravity = -np.asarray(m.opt.gravity)
+    link_of = {int(b): i for i, b in enumerate(plant.link_bodies)}
+    k = link_scales.shape[0]
+    H: list[list[list[jax.Array | None]]] = [[[None] * nv for _ in range(nv)] for _ in range(k)]
+    bias: list[list[jax.Array | None]] = [[None] * nv for _ in range(k)]
+
+    def add(total, term):
+        return term if total is None else total + term
+
+    for b in range(m.nbody):
+        dofs = [j for j in range(nv) if mask[b, j]]
+        if not dofs:
+            continue
+        inert = [d._impl.cinert[b, i] for i in range(10)]
+        cacc = []  # Σ_j cdof_dot_j q̇_j − gravity: bias acceleration of the body
+        for a in range(6):
+            t = None
+            for j in dofs:
+                t = add(t, cdof_dot[j][a] * qv[j])
+            if a >= 3 and gravity[a - 3] != 0:
+                t = t + gravity[a - 3]
+            cacc.append(t)
+        v = [d.cvel[b, a] for a in range(6)]
+        frc = [x + y for x, y in zip(_inert_mul(inert, cacc),
+                                     _motion_cross_force(v, _inert_mul(inert, v)))]
+        ic = {j: _inert_mul(inert, cdof[j]) for j in dofs}
+        s = link_scales[:, link_of[b]] if b in link_of else None
+        for h in range(k):
+            for i in dofs:
+                for j in dofs:
+                    if i <= j:
+                        term = _dot(cdof[i], ic[j])
+                        H[h][i][j] = add(H[h][i][j], term if s is None else s[h] * term)
+            for j in dofs:
+                term = _dot(frc, cdof[j])
+                bias[h][j] = add(bias[h][j], term if s is None else s[h] * term)
+    armature = np.asarray(m.dof_armature)
+    out = []
+    for h in range(k):
+        rows = []
+        for i in range(nv):
+            row = []
+            for j in range(nv):
+                e = H[h][min(i, j)][max(i, j)]
+                row.append(e + armature[i] if i == j and armature[i] != 0 else e)
+            rows.append(jnp.stack(row))
+        out.append(JointDynamics(H=jnp.stack(rows), bias=jnp.stack(bias[h])))
+    return tuple(out)
+
+
+def _cross(a, b):
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+
+def _dot(a, b):
+    t = a[0] * b[0]
+    for x, y in zip(a[1:], b[1:]):
+        t = t + x * y
+    return t
+
+
+def _inert_mul(c, v):
+    """Spatial inertia (10 entries, MJX's ``cinert`` layout) times a motion (6) → force (6)
+    (``mjx._src.math.inert_mul`` on lists of scalars)."""
+    ang = [c[0] * v[0] + c[3] * v[1] + c[4] * v[2], c[3] * v[0] + c[1] * v[1] + c[5] * v[2],
+           c[4] * v[0] + c[5] * v[1] + c[2] * v[2]]
+    p_lin = _cross(c[6:9], v[3:])
+    p_ang = _cross(c[6:9], v[:3])
+    return [ang[i] + p_lin[i] for i in range(3)] + [c[9] * v[3 + i] - p_ang[i] for i in range(3)]
+
+
+def _motion_cross_force(v, f):
+    """Spatial motion ×* force (``mjx._src.math.motion_cross_force`` on lists of scalars)."""
+    a, b, c = _cross(v[:3], f[:3]), _cross(v[3:], f[3:]), _cross(v[:3], f[3:])
+    return [a[i] + b[i] for i in range(3)] + c
 
 
 # --------------------------------------------------------------------------------------------
