@@ -64,7 +64,7 @@ def model64(request):
     name = request.param
     with jax.enable_x64(True):
         p = plant_lib.load_plant(name)
-        fn = jax.jit(lambda q, qd, s: plant_lib.state_terms(p, q, qd, s)[:2])
+        fn = jax.jit(lambda q, qd, s: plant_lib.state_terms(p, q, qd, s))
         yield name, p, fn
 
 
@@ -130,7 +130,7 @@ def test_step_equals_mjx_step_with_same_torque():
 
         @jax.jit
         def ours(q, qd):
-            kin, (dyn,), _ = plant_lib.state_terms(p, q, qd, p.mass_scale(masses)[None])
+            kin, (dyn,) = plant_lib.state_terms(p, q, qd, p.mass_scale(masses)[None])
             qacc = plant_lib.forward_dynamics(dyn, tau + kin.J.T @ f_h)
             return plant_lib.euler(q, qd, qacc, 1e-3), kin.J
 
@@ -148,14 +148,17 @@ def test_planar3_geometry_and_singularity():
         p = plant_lib.load_plant("gen3_planar3")
         np.testing.assert_allclose(p.nominal_masses, [3.70, 1.61, 1.75], atol=0.01)
         fn = jax.jit(lambda q: plant_lib.state_terms(p, q, jnp.zeros(3), jnp.ones((1, 3))))
+        axes_and_site = jax.jit(lambda q: (
+            jnp.stack([jnp.stack(c[:3]) for c in plant_lib.frames(p, q, jnp.zeros(3)).cdof]),
+            jnp.stack(plant_lib.frames(p, q, jnp.zeros(3)).site_pos)))
         rng = np.random.default_rng(3)
         heights = []
         for q in rng.uniform(-np.pi, np.pi, (N_STATES, 3)):
-            kin, _, d = fn(q)
-            np.testing.assert_allclose(np.abs(d.xaxis[:, 2]), 1.0, atol=1e-12)
-            heights.append(float(d.site_xpos[p.site_id][2]))
+            axes, site = axes_and_site(q)  # joint axes in the world (angular part of cdof)
+            np.testing.assert_allclose(np.abs(axes[:, 2]), 1.0, atol=1e-12)
+            heights.append(float(site[2]))
         assert np.ptp(heights) < 1e-12
-        kin, (dyn,), _ = fn(jnp.array([0.3, 0.0, -0.4]))
+        kin, (dyn,) = fn(jnp.array([0.3, 0.0, -0.4]))
         assert abs(np.linalg.det(kin.J)) < 1e-9
         k2 = plant_lib.dls_damping(kin.J, 0.01, 0.05)
         assert k2 > 0
@@ -163,7 +166,7 @@ def test_planar3_geometry_and_singularity():
         td = plant_lib.task_dynamics("inverse", dyn, kin.J, kin.Jdot_qdot, k2)
         assert np.all(np.isfinite(Jp)) and np.all(np.isfinite(td.H_w))
         # away from the singularity the damping is off and J# = J⁻¹
-        kin, _, _ = fn(jnp.array([0.3, 1.2, -0.4]))
+        kin, _ = fn(jnp.array([0.3, 1.2, -0.4]))
         assert plant_lib.dls_damping(kin.J, 0.01, 0.05) == 0
         np.testing.assert_allclose(plant_lib.dls_inverse(kin.J, 0.0), np.linalg.inv(kin.J), atol=1e-10)
 
@@ -173,7 +176,7 @@ def test_square_operational_form_equals_inverse_form():
     serves planar and redundant arms)."""
     with jax.enable_x64(True):
         p = plant_lib.load_plant("gen3_planar3")
-        kin, (dyn,), _ = plant_lib.state_terms(
+        kin, (dyn,) = plant_lib.state_terms(
             p, jnp.array([0.2, 1.0, 0.5]), jnp.array([0.3, -0.2, 0.4]), jnp.ones((1, 3))
         )
         a = plant_lib.task_dynamics("inverse", dyn, kin.J, kin.Jdot_qdot, 0.0)

@@ -91,9 +91,9 @@ def x64_operational():
         p = plant_lib.load_plant("gen3")
 
         def one(q, qd):
-            kin, (dyn,), _ = plant_lib.state_terms(p, q, qd, jnp.ones((1, p.n_links)))
+            kin, (dyn,) = plant_lib.state_terms(p, q, qd, jnp.ones((1, p.n_links)))
             td = plant_lib.task_dynamics("operational", dyn, kin.J, kin.Jdot_qdot, 0.0)
-            kin0, (dyn0,), _ = plant_lib.state_terms(p, q, 0 * qd, jnp.ones((1, p.n_links)))
+            kin0, (dyn0,) = plant_lib.state_terms(p, q, 0 * qd, jnp.ones((1, p.n_links)))
             td0 = plant_lib.task_dynamics("operational", dyn0, kin0.J, kin0.Jdot_qdot, 0.0)
             N_T = plant_lib.null_space_projector(dyn, kin.J, td.H_w)
             return td.H_w, td.SG_w, td0.SG_w, kin.J, dyn.H, N_T
@@ -147,7 +147,7 @@ def x64_steps():
 
         def one(params, inst, posture_q0, qd):
             s0 = rollout.init_state(setup, params, inst)
-            kin, _, _ = plant_lib.state_terms(plant, s0.qpos, qd, inst.true_scale[None], s0.R0)
+            kin, _ = plant_lib.state_terms(plant, s0.qpos, qd, inst.true_scale[None], s0.R0)
             # Mid-push (f_h ≠ 0) at a moving state, on the surface (σ = ẋ − ẋ_s = 0).
             s0 = s0._replace(qvel=qd, xdot_s=kin.xdot, xdot_c=kin.xdot, k=jnp.asarray(3, jnp.int32))
             _, rec = rollout.step(setup, params, inst.replace(q0=posture_q0), s0)

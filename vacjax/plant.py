@@ -3,8 +3,10 @@
 Design (why this is fast and still exact):
 
 * Kinematics, the handle Jacobian J and J̇q̇ do not depend on mass: they are computed **once per
-  step** (``mjx.kinematics``, ``mjx.com_pos``, ``mjx.com_vel`` on the nominal model) and shared by
-  the plant and the controller's believed model.
+  step** and shared by the plant and the controller's believed model — by MJX's general pipeline
+  (``mjx.kinematics``, ``com_pos``, ``com_vel``; :func:`mjx_frames`), or, for the serial hinge
+  chains every shipped arm is, by the same computation unrolled into scalar expressions
+  (:mod:`vacjax.chain`), which XLA:CPU runs several times faster under ``vmap``.
 * Scaling a link's mass by s scales its inertia by s and keeps its centre of mass (SPEC §2), so the
   link's spatial inertia (``cinert``) scales by exactly s. The composite-rigid-body (``crb``) and
   Newton–Euler (``rne``) passes are linear in ``cinert`` and frame-invariant, so the true plant's
@@ -28,6 +30,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from vacjax import chain as chain_lib
 from vacjax import linalg
 from vacjax.linalg import matmul as mm
 from vacjax import models as _models
@@ -54,6 +57,7 @@ class Plant:
     dtype: jnp.dtype
     body_dof_mask: np.ndarray  # (nbody, nv) 1 where dof j moves body b (ancestor-or-self)
     site_root: int  # root body of the handle's subtree (frame point of cdof)
+    chain: chain_lib.Chain | None = None  # serial hinge chain: unrolled kinematics (chain.py)
 
     @property
     def nv(self) -> int:
@@ -124,6 +128,7 @@ def _load_plant(name: str, x64: bool) -> Plant:
         dtype=jnp.float64 if x64 else jnp.float32,
         body_dof_mask=body_dof_mask,
         site_root=int(mj.body_rootid[mj.site_bodyid[site_id]]),
+        chain=chain_lib.from_model(mj, site_id),
     )
 
 
@@ -217,10 +222,36 @@ def task_position(
     return jnp.stack(parts)
 
 
+def mjx_frames(plant: Plant, qpos: jax.Array, qvel: jax.Array) -> chain_lib.Frames:
+    """The step's frames from MJX's general pipeline (``kinematics``, ``com_pos``, ``com_vel``):
+    any tree of joints. :func:`state_terms` uses :func:`vacjax.chain.frames` instead where the
+    arm is a serial hinge chain (every shipped model); this path is its reference in the tests."""
+    m = plant.mjx_model
+    d = plant.data0.replace(qpos=qpos, qvel=qvel)
+    d = mjx.kinematics(m, d)
+    d = mjx.com_pos(m, d)
+    d = mjx.com_vel(m, d)
+    e = chain_lib.entries
+    return chain_lib.Frames(
+        site_pos=e(d.site_xpos[plant.site_id]),
+        site_mat=e(d.site_xmat[plant.site_id].reshape(3, 3)),
+        origin=e(d.subtree_com[plant.site_root]),
+        cdof=e(d.cdof), cdof_dot=e(d.cdof_dot), cvel=e(d.cvel), cinert=e(d._impl.cinert),
+    )
+
+
+def frames(plant: Plant, qpos: jax.Array, qvel: jax.Array) -> chain_lib.Frames:
+    """The frames of one state: the unrolled serial-chain kinematics where the model is one,
+    MJX's general pipeline otherwise."""
+    if plant.chain is not None:
+        return chain_lib.frames(plant.chain, qpos, qvel)
+    return mjx_frames(plant, qpos, qvel)
+
+
 def state_terms(
     plant: Plant, qpos: jax.Array, qvel: jax.Array, link_scales: jax.Array,
     R_ref: jax.Array | None = None,
-) -> tuple[Kinematics, tuple[JointDynamics, ...], mjx.Data]:
+) -> tuple[Kinematics, tuple[JointDynamics, ...]]:
     """Everything a control step needs at (q, q̇), for several mass hypotheses at once.
 
     Args:
@@ -231,42 +262,45 @@ def state_terms(
         (:func:`task_position`); ignored by the planar models.
 
     Returns:
-      (kinematics, one JointDynamics per row of link_scales, the MJX data after kinematics).
+      (kinematics, one JointDynamics per row of link_scales).
     """
-    m = plant.mjx_model
-    d = plant.data0.replace(qpos=qpos, qvel=qvel)
-    d = mjx.kinematics(m, d)
-    d = mjx.com_pos(m, d)
-    d = mjx.com_vel(m, d)
-    dtype = d.cdof.dtype
-    mask = jnp.asarray(plant.body_dof_mask, dtype)  # (nbody, nv)
-    cdof, cdof_dot, cvel = d.cdof, d.cdof_dot, d.cvel  # (nv, 6), (nv, 6), (nbody, 6)
+    f = frames(plant, qpos, qvel)
+    dtype = plant.dtype
+    nv = plant.nv
+    qv = [qvel[j] for j in range(nv)]
+    moves = plant.body_dof_mask[plant.site_body] > 0
 
-    # --- handle Jacobian and J̇q̇ (as mjx.jac / jac_dot, with the dof mask built once) ------
-    point = d.site_xpos[plant.site_id]
-    offset = point - d.subtree_com[plant.site_root]
-    site_mask = mask[plant.site_body][:, None]
-    jacp = (cdof[:, 3:] + jnp.cross(cdof[:, :3], offset)) * site_mask  # (nv, 3)
-    jacr = cdof[:, :3] * site_mask
-    cv = cvel[plant.site_body]
-    pvel_lin = cv[3:] - jnp.cross(offset, cv[:3])
-    jdp = (cdof_dot[:, 3:] + jnp.cross(cdof_dot[:, :3], offset) + jnp.cross(cdof[:, :3], pvel_lin)) * site_mask
-    jdr = cdof_dot[:, :3] * site_mask
-    full = jnp.concatenate([jacp.T, jacr.T], axis=0)  # (6, nv)
-    full_dot = jnp.concatenate([jdp.T, jdr.T], axis=0)
-    J = jnp.stack([full[r] for r in plant.spec.rows])  # static rows: slices, not a gather
-    Jdot_qdot = mm(jnp.stack([full_dot[r] for r in plant.spec.rows]), qvel)
-    R = d.site_xmat[plant.site_id].reshape(3, 3)
+    # --- handle Jacobian and J̇q̇ (mjx.jac / jac_dot with the static dof mask) ----------------
+    C = chain_lib
+    offset = C.vsub(f.site_pos, f.origin)
+    cv = f.cvel[plant.site_body]
+    pvel_lin = C.vsub(cv[3:], C.cross(offset, cv[:3]))
+    cols, cols_dot = [], []  # per dof: (jacp; jacr) and its rate
+    for j in range(nv):
+        if not moves[j]:
+            cols.append([0.0] * 6)
+            cols_dot.append([0.0] * 6)
+            continue
+        c, cd = f.cdof[j], f.cdof_dot[j]
+        cols.append(C.vadd(c[3:], C.cross(c[:3], offset)) + list(c[:3]))
+        cols_dot.append(
+            C.vadd(C.vadd(cd[3:], C.cross(cd[:3], offset)), C.cross(c[:3], pvel_lin))
+            + list(cd[:3])
+        )
+    rows = plant.spec.rows
+    J_s = [[cols[j][r] for j in range(nv)] for r in rows]
+    J = C.to_array(J_s, dtype)
+    Jdot_qdot = C.to_array([C.dot([cols_dot[j][r] for j in range(nv)], qv) for r in rows], dtype)
+    xdot = C.to_array([C.dot(row, qv) for row in J_s], dtype)
+    point = C.to_array(f.site_pos, dtype)
+    R = C.to_array(f.site_mat, dtype)
     x = task_position(plant.spec, point, R, R_ref)
-    kin = Kinematics(x=x, xdot=mm(J, qvel), J=J, Jdot_qdot=Jdot_qdot, R=R)
-
-    # --- H(q) and C q̇ + G, decomposed per body (linear in each body's spatial inertia) -------
-    dyns = joint_dynamics(plant, d, qvel, link_scales)
-    return kin, dyns, d
+    kin = Kinematics(x=x, xdot=xdot, J=J, Jdot_qdot=Jdot_qdot, R=R)
+    return kin, joint_dynamics(plant, f, qvel, link_scales)
 
 
 def joint_dynamics(
-    plant: Plant, d: mjx.Data, qvel: jax.Array, link_scales: jax.Array
+    plant: Plant, f: chain_lib.Frames, qvel: jax.Array, link_scales: jax.Array
 ) -> tuple[JointDynamics, ...]:
     """H(q) and C(q, q̇) q̇ + G(q) for each row of ``link_scales`` from one set of frames.
 
@@ -278,94 +312,52 @@ def joint_dynamics(
     where a_b (bias acceleration, gravity included) and v_b (``cvel``) do not depend on mass, so
     the per-body terms are built once and every mass hypothesis is a weighted sum of them. The
     dof masks are static, so the sums run over exactly the nonzero (body, dof) pairs, written as
-    scalar expressions over the entries (as in :mod:`vacjax.linalg`): under ``vmap`` XLA fuses
-    them into a few elementwise loops, where batched einsums over 3×6 blocks lower to one tiny
-    dot per instance (≈ 2× slower for the whole step on XLA:CPU).
+    scalar expressions over the entries (:mod:`vacjax.chain`): under ``vmap`` XLA fuses them
+    into a few elementwise loops, where batched einsums over 3×6 blocks lower to one tiny dot
+    per instance (≈ 2× slower for the whole step on XLA:CPU).
     """
+    C = chain_lib
     m = plant.mjx_model
     nv = plant.nv
     mask = plant.body_dof_mask > 0
-    cdof = [[d.cdof[j, a] for a in range(6)] for j in range(nv)]
-    cdof_dot = [[d.cdof_dot[j, a] for a in range(6)] for j in range(nv)]
     qv = [qvel[j] for j in range(nv)]
     if m.opt.disableflags & mjx.DisableBit.GRAVITY:
-        gravity = np.zeros(3)
+        gravity = [0.0, 0.0, 0.0]
     else:
-        gravity = -np.asarray(m.opt.gravity)
+        gravity = [float(-g) for g in np.asarray(m.opt.gravity)]
     link_of = {int(b): i for i, b in enumerate(plant.link_bodies)}
     k = link_scales.shape[0]
-    H: list[list[list[jax.Array | None]]] = [[[None] * nv for _ in range(nv)] for _ in range(k)]
-    bias: list[list[jax.Array | None]] = [[None] * nv for _ in range(k)]
-
-    def add(total, term):
-        return term if total is None else total + term
-
+    H: list = [[[0.0] * nv for _ in range(nv)] for _ in range(k)]
+    bias: list = [[0.0] * nv for _ in range(k)]
     for b in range(m.nbody):
         dofs = [j for j in range(nv) if mask[b, j]]
         if not dofs:
             continue
-        inert = [d._impl.cinert[b, i] for i in range(10)]
-        cacc = []  # Σ_j cdof_dot_j q̇_j − gravity: bias acceleration of the body
-        for a in range(6):
-            t = None
-            for j in dofs:
-                t = add(t, cdof_dot[j][a] * qv[j])
-            if a >= 3 and gravity[a - 3] != 0:
-                t = t + gravity[a - 3]
-            cacc.append(t)
-        v = [d.cvel[b, a] for a in range(6)]
-        frc = [x + y for x, y in zip(_inert_mul(inert, cacc),
-                                     _motion_cross_force(v, _inert_mul(inert, v)))]
-        ic = {j: _inert_mul(inert, cdof[j]) for j in dofs}
+        inert = f.cinert[b]
+        cacc = [0.0, 0.0, 0.0] + gravity  # bias acceleration of the body: Σ_j ċdof_j q̇_j − g
+        for j in dofs:
+            cacc = C.vadd(cacc, C.vscale(qv[j], f.cdof_dot[j]))
+        v = f.cvel[b]
+        frc = C.vadd(C.inert_mul(inert, cacc), C.motion_cross_force(v, C.inert_mul(inert, v)))
+        ic = {j: C.inert_mul(inert, f.cdof[j]) for j in dofs}
         s = link_scales[:, link_of[b]] if b in link_of else None
         for h in range(k):
             for i in dofs:
                 for j in dofs:
                     if i <= j:
-                        term = _dot(cdof[i], ic[j])
-                        H[h][i][j] = add(H[h][i][j], term if s is None else s[h] * term)
+                        term = C.dot(f.cdof[i], ic[j])
+                        H[h][i][j] = C.add(H[h][i][j], term if s is None else C.mul(s[h], term))
             for j in dofs:
-                term = _dot(frc, cdof[j])
-                bias[h][j] = add(bias[h][j], term if s is None else s[h] * term)
-    armature = np.asarray(m.dof_armature)
+                term = C.dot(frc, f.cdof[j])
+                bias[h][j] = C.add(bias[h][j], term if s is None else C.mul(s[h], term))
+    armature = [float(a) for a in np.asarray(m.dof_armature)]
     out = []
     for h in range(k):
-        rows = []
-        for i in range(nv):
-            row = []
-            for j in range(nv):
-                e = H[h][min(i, j)][max(i, j)]
-                row.append(e + armature[i] if i == j and armature[i] != 0 else e)
-            rows.append(jnp.stack(row))
-        out.append(JointDynamics(H=jnp.stack(rows), bias=jnp.stack(bias[h])))
+        Hh = [[C.add(H[h][min(i, j)][max(i, j)], armature[i] if i == j else 0.0)
+               for j in range(nv)] for i in range(nv)]
+        out.append(JointDynamics(H=C.to_array(Hh, plant.dtype),
+                                 bias=C.to_array(bias[h], plant.dtype)))
     return tuple(out)
-
-
-def _cross(a, b):
-    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-
-
-def _dot(a, b):
-    t = a[0] * b[0]
-    for x, y in zip(a[1:], b[1:]):
-        t = t + x * y
-    return t
-
-
-def _inert_mul(c, v):
-    """Spatial inertia (10 entries, MJX's ``cinert`` layout) times a motion (6) → force (6)
-    (``mjx._src.math.inert_mul`` on lists of scalars)."""
-    ang = [c[0] * v[0] + c[3] * v[1] + c[4] * v[2], c[3] * v[0] + c[1] * v[1] + c[5] * v[2],
-           c[4] * v[0] + c[5] * v[1] + c[2] * v[2]]
-    p_lin = _cross(c[6:9], v[3:])
-    p_ang = _cross(c[6:9], v[:3])
-    return [ang[i] + p_lin[i] for i in range(3)] + [c[9] * v[3 + i] - p_ang[i] for i in range(3)]
-
-
-def _motion_cross_force(v, f):
-    """Spatial motion ×* force (``mjx._src.math.motion_cross_force`` on lists of scalars)."""
-    a, b, c = _cross(v[:3], f[:3]), _cross(v[3:], f[3:]), _cross(v[:3], f[3:])
-    return [a[i] + b[i] for i in range(3)] + c
 
 
 # --------------------------------------------------------------------------------------------

@@ -145,9 +145,9 @@ def init_state(setup: Setup, params: Params, inst: Instance) -> SimState:
     dtype = p.dtype
     qpos = inst.q0.astype(dtype)
     qvel = jnp.zeros_like(qpos)
-    kin, _, _ = plant_lib.state_terms(p, qpos, qvel, jnp.stack([inst.true_scale]))
+    kin, _ = plant_lib.state_terms(p, qpos, qvel, jnp.stack([inst.true_scale]))
     if p.n >= 6:  # spatial arm: orientation error from the initial orientation (plant.task_position)
-        kin, _, _ = plant_lib.state_terms(p, qpos, qvel, jnp.stack([inst.true_scale]), kin.R)
+        kin, _ = plant_lib.state_terms(p, qpos, qvel, jnp.stack([inst.true_scale]), kin.R)
     n = p.n
     z = jnp.zeros((n,), dtype)
     n_t = int(sum(p.spec.translational))
@@ -193,7 +193,7 @@ def step(setup: Setup, params: Params, inst: Instance, state: SimState):
     scales = jnp.stack([inst.true_scale, inst.model_scale]).astype(dtype)
 
     # --- plant and controller model at the measured state (kinematics shared) -------------
-    kin, (dyn_true, dyn_hat), _ = plant_lib.state_terms(p, qpos, qvel, scales, state.R0)
+    kin, (dyn_true, dyn_hat) = plant_lib.state_terms(p, qpos, qvel, scales, state.R0)
     J = kin.J
     k2 = plant_lib.dls_damping(J, params.dls_threshold, params.dls_damping)
     td_true = plant_lib.task_dynamics(spec.dynamics, dyn_true, J, kin.Jdot_qdot, k2)
