@@ -296,7 +296,25 @@ def state_terms(
     R = C.to_array(f.site_mat, dtype)
     x = task_position(plant.spec, point, R, R_ref)
     kin = Kinematics(x=x, xdot=xdot, J=J, Jdot_qdot=Jdot_qdot, R=R)
-    return kin, joint_dynamics(plant, f, qvel, link_scales)
+    return materialize((kin, joint_dynamics(plant, f, qvel, link_scales)))
+
+
+def materialize(tree):
+    """The tree's array leaves through one ``lax.optimization_barrier`` (Python-float constants
+    pass untouched, keeping their folding).
+
+    Why: the frames and joint dynamics are long elementwise expressions with several consumers
+    (task dynamics of both models, forward dynamics, metrics). XLA's loop fusion duplicates a
+    producer into each consuming fusion rather than writing it to memory once, so without the
+    barrier every consumer recomputes the chain's kinematics — sines and cosines included — and
+    the closed loop ran ≈ 2.5× slower on XLA:CPU. The barrier is the identity (and has the
+    identity's derivative)."""
+    leaves, treedef = jax.tree.flatten(tree)
+    idx = [i for i, v in enumerate(leaves) if not isinstance(v, float)]
+    out = jax.lax.optimization_barrier([leaves[i] for i in idx])
+    for i, v in zip(idx, out):
+        leaves[i] = v
+    return jax.tree.unflatten(treedef, leaves)
 
 
 def joint_dynamics(

@@ -178,6 +178,40 @@ def _select(mask, a, b):
     return jax.tree.map(lambda x, y: jnp.where(mask, x, y), a, b)
 
 
+# Reductions over the few entries of one instance's small arrays, unrolled: under vmap on XLA:CPU
+# a reduce over a minor axis of size 3 is a kernel of its own, elementwise chains fuse.
+
+
+def _entries(x) -> list:
+    x = jnp.asarray(x)
+    flat = x.reshape(-1)
+    return [flat[i] for i in range(flat.shape[0])]
+
+
+def _sum(xs):
+    return functools.reduce(lambda a, b: a + b, xs)
+
+
+def _total(arrays) -> jax.Array:
+    return _sum([v for a in arrays for v in _entries(a)])
+
+
+def _max(xs):
+    return functools.reduce(jnp.maximum, xs)
+
+
+def _min(xs):
+    return functools.reduce(jnp.minimum, xs)
+
+
+def _all(xs):
+    return functools.reduce(lambda a, b: a & b, xs)
+
+
+def _any(xs):
+    return functools.reduce(lambda a, b: a | b, xs)
+
+
 def step(setup: Setup, params: Params, inst: Instance, state: SimState):
     """One 1-kHz control step of the SMC-VAC loop (SPEC §3–5, eq. 30–52).
 
@@ -305,11 +339,14 @@ def step(setup: Setup, params: Params, inst: Instance, state: SimState):
 
     # --- divergence: NaN or runaway freezes the instance and flags it -----------------------
     new = (qpos_n, qvel_n, qacc, x_c_n, xdot_c_n, K_d, xdot_s_n, phi_next, filt_meas, filt_s)
-    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(new)]))
-    runaway = (jnp.max(jnp.abs(qvel_n)) > setup.qdot_runaway) | (
-        jnp.max(jnp.abs(xdot)) > setup.vel_runaway
+    # One isfinite of the sum of every entry: NaN and ±inf propagate through the sum (inf − inf
+    # is NaN), and a finite state can only overflow it when some entry is ~1e38, far beyond the
+    # runaway limits. Scalar sums and maxima over the static entries fuse; reductions do not.
+    finite = jnp.isfinite(_total(list(jax.tree.leaves(new)) + [u]))
+    runaway = (_max([jnp.abs(v) for v in _entries(qvel_n)]) > setup.qdot_runaway) | (
+        _max([jnp.abs(v) for v in _entries(xdot)]) > setup.vel_runaway
     )
-    bad = ~finite | runaway | ~jnp.all(jnp.isfinite(u))
+    bad = ~finite | runaway
     diverged = state.diverged | bad
     old = (state.qpos, state.qvel, state.qacc, state.x_c, state.xdot_c, state.K_d,
            state.xdot_s, state.phi, state.filt_meas, state.filt_s)
@@ -320,36 +357,38 @@ def step(setup: Setup, params: Params, inst: Instance, state: SimState):
     live = ~diverged
     active = live & (state.k >= setup.transient_steps)
     w = active.astype(dtype)
-    e = jnp.linalg.norm(jnp.where(trans, xdot - state.xdot_c, 0.0))
-    e = jnp.where(live, e, 0.0)
-    pos_e = jnp.linalg.norm(jnp.where(trans, x - state.x_c, 0.0))
+    rows_t = [int(i) for i in np.flatnonzero(trans)]
+
+    def norm_t(v):  # Euclidean norm of the translational rows
+        return jnp.sqrt(_sum([v[i] * v[i] for i in rows_t]))
+
+    e = jnp.where(live, norm_t(xdot - state.xdot_c), 0.0)
+    pos_e = norm_t(x - state.x_c)
     # x_c − x_r is defined in human-following only (leading has no reference): 0 there
     if setup.mode == "following":
-        ref_e = jnp.linalg.norm(jnp.where(trans, state.x_c - ref.x, 0.0))
+        ref_e = norm_t(state.x_c - ref.x)
     else:
         ref_e = jnp.zeros((), dtype)
     residual = params.M * (xdd_true - ref.xddot) + D * (xdot - ref.xdot) + K_d * (x - ref.x) - f_true
-    res = jnp.linalg.norm(jnp.where(trans, residual, 0.0))
-    u_t = jnp.where(live, u[trans], 0.0)
+    res = norm_t(residual)
+    u_t = jnp.where(live, jnp.stack([u[i] for i in rows_t]), 0.0)
     b0, b1, b2, a1, a2 = met.highpass_coefficients(setup.hf_cutoff, dt)
     z1, z2 = acc.hp_state[0], acc.hp_state[1]
     hp = b0 * u_t + z1
     hp_state = jnp.stack([b1 * u_t - a1 * hp + z2, b2 * u_t - a2 * hp])
-    in_layer = jnp.all(jnp.abs(sigma) <= phi)
-    V = 0.5 * jnp.sum(sigma * mm(td_true.H_w, sigma))
+    in_layer = _all(_entries(jnp.abs(sigma) <= phi))
+    V = 0.5 * _sum(_entries(sigma * mm(td_true.H_w, sigma)))
     Vdot = (V - state.V_prev) / dt
-    viol = state.outside_prev & (Vdot > -jnp.sum(params.eta * jnp.abs(state.sigma_prev)))
+    viol = state.outside_prev & (Vdot > -_sum(_entries(params.eta * jnp.abs(state.sigma_prev))))
     dH = td_hat.H_w - td_true.H_w
     dSG = td_hat.SG_w - td_true.SG_w
     K_req = jnp.abs(mm(dH, xdd_s) + dSG) + params.eta
-    ratio = jnp.min(jnp.where(trans, K_eff / jnp.maximum(K_req, 1e-9), jnp.inf))
-    speed_over = jnp.max(jnp.where(trans, jnp.abs(xdot) - params.xdot_max, -jnp.inf))
-    saturated = jnp.any((limit > 0) & (jnp.abs(tau_cmd) >= limit))
+    ratio = _min([(K_eff / jnp.maximum(K_req, 1e-9))[i] for i in rows_t])
+    speed_over = _max([(jnp.abs(xdot) - params.xdot_max)[i] for i in rows_t])
+    saturated = _any(_entries((limit > 0) & (jnp.abs(tau_cmd) >= limit)))
     lo, hi = p.jnt_range[:, 0], p.jnt_range[:, 1]
-    ranged = ~np.isnan(lo)
-    out_of_range = jnp.any(
-        jnp.where(ranged, (qpos < np.nan_to_num(lo)) | (qpos > np.nan_to_num(hi)), False)
-    )
+    ranged = [j for j in range(p.nv) if not np.isnan(lo[j])]
+    out_of_range = _any([(qpos[j] < lo[j]) | (qpos[j] > hi[j]) for j in ranged])
     # K̇ = (K_k − K_{k−1})/Δt loses ~eps·|K|/Δt to rounding; don't count that as a violation
     x_tilde = state.x_c - ref.x
     slack = 2.0 * jnp.finfo(dtype).eps * (jnp.abs(K_d) + jnp.abs(state.K_d)) / dt * x_tilde**2
@@ -376,7 +415,7 @@ def step(setup: Setup, params: Params, inst: Instance, state: SimState):
         overspeed=jnp.where(active, jnp.maximum(acc.overspeed, speed_over), acc.overspeed),
         passivity=acc.passivity + w * passivity_bad,
         torque_peak=jnp.where(
-            active, jnp.maximum(acc.torque_peak, jnp.max(jnp.abs(tau_cmd))), acc.torque_peak
+            active, jnp.maximum(acc.torque_peak, _max(_entries(jnp.abs(tau_cmd)))), acc.torque_peak
         ),
         saturated=acc.saturated + w * saturated,
         out_of_range=acc.out_of_range + w * out_of_range,
