@@ -86,19 +86,6 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _timed(fn, repeat: int, min_time: float = 1.0) -> float:
-    """Best wall time of ``fn()`` over up to ``repeat`` calls (stops once ``min_time`` spent)."""
-    best, spent = float("inf"), 0.0
-    for _ in range(max(1, repeat)):
-        t0 = time.perf_counter()
-        fn()
-        dt = time.perf_counter() - t0
-        best, spent = min(best, dt), spent + dt
-        if spent >= min_time:
-            break
-    return best
-
-
 # ------------------------------------------------------------------------------------------
 # (a) and (b)
 # ------------------------------------------------------------------------------------------
@@ -125,7 +112,8 @@ def physics_fn(model: str, steps: int):
     return jax.jit(jax.vmap(one)), p
 
 
-def measure_physics(model: str, inst, steps: int, repeat: int) -> dict[str, float]:
+def prepare_physics(model: str, inst, steps: int):
+    """Compiled (a) and its compile time: ``(run, compile_s)``, ``run()`` blocks until done."""
     import jax
 
     fn, p = physics_fn(model, steps)
@@ -134,29 +122,41 @@ def measure_physics(model: str, inst, steps: int, repeat: int) -> dict[str, floa
     t0 = time.perf_counter()
     compiled = fn.lower(scale, q0).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(scale, q0))  # warm-up
-    run = _timed(lambda: jax.block_until_ready(compiled(scale, q0)), repeat)
-    B = q0.shape[0]
-    return {"steps_per_s": B * steps / run, "run_s": run, "compile_s": compile_s}
+    run = lambda: jax.block_until_ready(compiled(scale, q0))  # noqa: E731
+    run()  # warm-up
+    return run, compile_s
 
 
-def measure_closed_loop(setup, params, inst, repeat: int) -> dict[str, float]:
+def prepare_closed_loop(setup, params, inst):
+    """Compiled (b): ``(run, compile_s, metrics)``; the first call (compile + one run) is timed
+    and the compile time is that minus one warm run."""
     import jax
 
     from vacjax import rollout
 
     axes = rollout.all_batched(inst)
+    run = lambda: jax.block_until_ready(  # noqa: E731
+        rollout.rollout(setup, params, inst, inst_axes=axes))
     t0 = time.perf_counter()
-    out = rollout.rollout(setup, params, inst, inst_axes=axes)
-    jax.block_until_ready(out)
+    out = run()
     first = time.perf_counter() - t0
-    run = _timed(lambda: jax.block_until_ready(rollout.rollout(setup, params, inst,
-                                                               inst_axes=axes)), repeat)
-    B = inst.q0.shape[0]
-    metrics = out[0]
-    return {"steps_per_s": B * setup.n_steps / run, "run_s": run,
-            "compile_s": max(first - run, 0.0),
-            "diverged_frac": float(np.mean(np.asarray(metrics["diverged"])))}
+    t0 = time.perf_counter()
+    run()
+    warm = time.perf_counter() - t0
+    return run, max(first - warm, 0.0), out[0]
+
+
+def time_interleaved(runs: dict, repeat: int) -> dict[str, float]:
+    """Best wall time of each ``runs[k]()`` over ``repeat`` rounds, the implementations taking
+    turns within each round, so that drift in the machine's speed (a shared host) falls on all
+    of them alike rather than on whichever ran last."""
+    best = {k: float("inf") for k in runs}
+    for _ in range(max(1, repeat)):
+        for k, fn in runs.items():
+            t0 = time.perf_counter()
+            fn()
+            best[k] = min(best[k], time.perf_counter() - t0)
+    return best
 
 
 # ------------------------------------------------------------------------------------------
@@ -176,15 +176,17 @@ def bench_one(model: str, batch: int, steps: int, skip: set[str], *, repeat: int
     for key in ("physics_steps_per_s", "closed_loop_steps_per_s", "reference_steps_per_s",
                 "batch_peer_steps_per_s", "batch_physics_steps_per_s"):
         row[key] = None
+    runs = {}
     if "a" not in skip:
-        a = measure_physics(model, inst, steps, repeat)
-        row["physics_steps_per_s"] = a["steps_per_s"]
-        row["physics_compile_s"] = a["compile_s"]
+        runs["a"], row["physics_compile_s"] = prepare_physics(model, inst, steps)
     if "b" not in skip:
-        b = measure_closed_loop(setup, params, inst, repeat)
-        row["closed_loop_steps_per_s"] = b["steps_per_s"]
-        row["compile_s"] = b["compile_s"]
-        row["diverged_frac"] = b["diverged_frac"]
+        runs["b"], row["compile_s"], metrics = prepare_closed_loop(setup, params, inst)
+        row["diverged_frac"] = float(np.mean(np.asarray(metrics["diverged"])))
+    best = time_interleaved(runs, repeat)
+    if "a" in best:
+        row["physics_steps_per_s"] = batch * steps / best["a"]
+    if "b" in best:
+        row["closed_loop_steps_per_s"] = batch * steps / best["b"]
     law = ref.law_from_vacjax(setup, jax_tree_numpy(params))
     insts = ref.instances_to_numpy(inst)
     with np.errstate(all="ignore"):
@@ -356,7 +358,7 @@ def register(sub) -> None:
     p.add_argument("--skip", default="", type=_skip,
                    help="implementations to skip: a (mjx physics), b (vacjax), c (reference), "
                         "d (mujoco.batch + NumPy), e (mujoco.batch physics)")
-    p.add_argument("--repeat", type=int, default=3, help="timed calls per measurement (best)")
+    p.add_argument("--repeat", type=int, default=3, help="timing rounds, (a) and (b) taking turns in each; best of each reported")
     p.add_argument("--ref-instances", type=int, default=0,
                    help="instances (c) runs (default 4 per core; its rate is batch-independent)")
     p.add_argument("--nthread", type=int, default=0, help="mujoco.batch threads (0: all cores)")

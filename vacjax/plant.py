@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 from typing import NamedTuple
 
 import jax
@@ -128,7 +129,7 @@ def _load_plant(name: str, x64: bool) -> Plant:
         dtype=jnp.float64 if x64 else jnp.float32,
         body_dof_mask=body_dof_mask,
         site_root=int(mj.body_rootid[mj.site_bodyid[site_id]]),
-        chain=chain_lib.from_model(mj, site_id),
+        chain=None if os.environ.get("VACJAX_KINEMATICS") == "mjx" else chain_lib.from_model(mj, site_id),
     )
 
 
@@ -289,9 +290,11 @@ def state_terms(
         )
     rows = plant.spec.rows
     J_s = [[cols[j][r] for j in range(nv)] for r in rows]
+    jdq = [C.dot([cols_dot[j][r] for j in range(nv)], qv) for r in rows]
+    xd = [C.dot(row, qv) for row in J_s]
     J = C.to_array(J_s, dtype)
-    Jdot_qdot = C.to_array([C.dot([cols_dot[j][r] for j in range(nv)], qv) for r in rows], dtype)
-    xdot = C.to_array([C.dot(row, qv) for row in J_s], dtype)
+    Jdot_qdot = C.to_array(jdq, dtype)
+    xdot = C.to_array(xd, dtype)
     point = C.to_array(f.site_pos, dtype)
     R = C.to_array(f.site_mat, dtype)
     x = task_position(plant.spec, point, R, R_ref)
@@ -301,14 +304,16 @@ def state_terms(
 
 def materialize(tree):
     """The tree's array leaves through one ``lax.optimization_barrier`` (Python-float constants
-    pass untouched, keeping their folding).
+    pass untouched, keeping their folding). The barrier is the identity, with the identity's
+    derivative.
 
     Why: the frames and joint dynamics are long elementwise expressions with several consumers
-    (task dynamics of both models, forward dynamics, metrics). XLA's loop fusion duplicates a
-    producer into each consuming fusion rather than writing it to memory once, so without the
-    barrier every consumer recomputes the chain's kinematics — sines and cosines included — and
-    the closed loop ran ≈ 2.5× slower on XLA:CPU. The barrier is the identity (and has the
-    identity's derivative)."""
+    (task dynamics of both models, forward dynamics, metrics). Without the barrier XLA:CPU
+    fused them into the consumers, recomputing the chain's kinematics (sines and cosines
+    included) many times per step: the gen3_planar3 closed loop ran ≈ 2.5× slower (measured
+    with ``vacjax bench``; the compiled HLO holds no barrier — XLA expands it early — so what it
+    changes is what the passes before fusion merge).
+    """
     leaves, treedef = jax.tree.flatten(tree)
     idx = [i for i, v in enumerate(leaves) if not isinstance(v, float)]
     out = jax.lax.optimization_barrier([leaves[i] for i in idx])
