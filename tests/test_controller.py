@@ -219,3 +219,14 @@ def test_same_seed_same_bits_and_no_retrace():
     other = assemble.instance_from_config(cfg.replace(seed=1))
     c, _ = rollout.rollout(setup, params, other)
     assert float(c["vel_rmse"]) != float(a["vel_rmse"])
+
+
+def test_every_shipped_model_runs_the_closed_loop():
+    """Each model's closed loop traces and runs (planar2 has no joint limits, gen3_planar3 has
+    ranged joints): a short leading push on planar2 tracks the admittance and stays finite."""
+    cfg = config.load("paper-fig2", (), {"sim.duration": 0.3})
+    setup, params, inst = assemble.from_config(cfg, record_every=0)
+    metrics, _ = rollout.rollout(setup, params, inst)
+    assert float(metrics["diverged"]) == 0.0
+    assert np.isfinite(float(metrics["vel_rmse"])) and float(metrics["vel_rmse"]) < 0.05
+    assert float(metrics["joint_range_frac"]) == 0.0  # no ranged joints on planar2

@@ -205,11 +205,11 @@ def _min(xs):
 
 
 def _all(xs):
-    return functools.reduce(lambda a, b: a & b, xs)
+    return functools.reduce(lambda a, b: a & b, xs, jnp.ones((), bool))
 
 
 def _any(xs):
-    return functools.reduce(lambda a, b: a | b, xs)
+    return functools.reduce(lambda a, b: a | b, xs, jnp.zeros((), bool))
 
 
 def step(setup: Setup, params: Params, inst: Instance, state: SimState):
