@@ -74,3 +74,22 @@ def test_constant_folding_drops_zero_terms():
     assert chain_lib.add(0.0, x) is x
     assert chain_lib.dot([0.0, 2.0], [x, 3.0]) == 6.0
     np.testing.assert_allclose(chain_lib.cross([1.0, 0.0, 0.0], [0.0, x, 0.0])[2], 2.0)
+
+
+def test_kinematics_switch_is_validated(monkeypatch):
+    from vacjax.models import load_mj_model
+
+    mj = load_mj_model("gen3_planar3")
+    site = mj.site("handle").id
+    monkeypatch.setenv(plant_lib.KINEMATICS_ENV, "mjx")
+    assert plant_lib._chain(mj, site, "gen3_planar3") is None
+    monkeypatch.setenv(plant_lib.KINEMATICS_ENV, "chain")
+    assert plant_lib._chain(mj, site, "gen3_planar3") is not None
+    monkeypatch.setenv(plant_lib.KINEMATICS_ENV, "fast")
+    with pytest.raises(ValueError, match="VACJAX_KINEMATICS.*'fast'.*expected"):
+        plant_lib._chain(mj, site, "gen3_planar3")
+    ball = mujoco.MjModel.from_xml_string("""<mujoco><worldbody><body><joint type="ball"/>
+      <geom size=".1" mass="1"/><site name="handle"/></body></worldbody></mujoco>""")
+    monkeypatch.setenv(plant_lib.KINEMATICS_ENV, "chain")
+    with pytest.raises(ValueError, match="not a serial hinge chain"):
+        plant_lib._chain(ball, ball.site("handle").id, "ball")

@@ -148,9 +148,12 @@ def test_planar3_geometry_and_singularity():
         p = plant_lib.load_plant("gen3_planar3")
         np.testing.assert_allclose(p.nominal_masses, [3.70, 1.61, 1.75], atol=0.01)
         fn = jax.jit(lambda q: plant_lib.state_terms(p, q, jnp.zeros(3), jnp.ones((1, 3))))
-        axes_and_site = jax.jit(lambda q: (
-            jnp.stack([jnp.stack(c[:3]) for c in plant_lib.frames(p, q, jnp.zeros(3)).cdof]),
-            jnp.stack(plant_lib.frames(p, q, jnp.zeros(3)).site_pos)))
+
+        @jax.jit
+        def axes_and_site(q):
+            f = plant_lib.frames(p, q, jnp.zeros(3))
+            return jnp.stack([jnp.stack(c[:3]) for c in f.cdof]), jnp.stack(f.site_pos)
+
         rng = np.random.default_rng(3)
         heights = []
         for q in rng.uniform(-np.pi, np.pi, (N_STATES, 3)):

@@ -129,8 +129,25 @@ def _load_plant(name: str, x64: bool) -> Plant:
         dtype=jnp.float64 if x64 else jnp.float32,
         body_dof_mask=body_dof_mask,
         site_root=int(mj.body_rootid[mj.site_bodyid[site_id]]),
-        chain=None if os.environ.get("VACJAX_KINEMATICS") == "mjx" else chain_lib.from_model(mj, site_id),
+        chain=_chain(mj, site_id, name),
     )
+
+
+KINEMATICS_ENV = "VACJAX_KINEMATICS"
+
+
+def _chain(mj: mujoco.MjModel, site_id: int, name: str) -> chain_lib.Chain | None:
+    """The unrolled serial chain, unless ``$VACJAX_KINEMATICS`` asks for MJX's general pipeline.
+
+    ``auto`` (or unset): the chain where the model is one. ``mjx``: always MJX. ``chain``: the
+    chain, and an error for a model that is not one. Read when a model is first loaded."""
+    mode = os.environ.get(KINEMATICS_ENV, "auto")
+    if mode not in ("auto", "mjx", "chain"):
+        raise ValueError(f"${KINEMATICS_ENV} = {mode!r}: expected 'auto', 'mjx' or 'chain'")
+    chain = None if mode == "mjx" else chain_lib.from_model(mj, site_id)
+    if mode == "chain" and chain is None:
+        raise ValueError(f"${KINEMATICS_ENV} = 'chain': model {name!r} is not a serial hinge chain")
+    return chain
 
 
 def load_plant(name: str) -> Plant:
@@ -303,9 +320,8 @@ def state_terms(
 
 
 def materialize(tree):
-    """The tree's array leaves through one ``lax.optimization_barrier`` (Python-float constants
-    pass untouched, keeping their folding). The barrier is the identity, with the identity's
-    derivative.
+    """The tree (of arrays) through one ``lax.optimization_barrier``: the identity, with the
+    identity's derivative.
 
     Why: the frames and joint dynamics are long elementwise expressions with several consumers
     (task dynamics of both models, forward dynamics, metrics). Without the barrier XLA:CPU
@@ -314,12 +330,7 @@ def materialize(tree):
     with ``vacjax bench``; the compiled HLO holds no barrier — XLA expands it early — so what it
     changes is what the passes before fusion merge).
     """
-    leaves, treedef = jax.tree.flatten(tree)
-    idx = [i for i, v in enumerate(leaves) if not isinstance(v, float)]
-    out = jax.lax.optimization_barrier([leaves[i] for i in idx])
-    for i, v in zip(idx, out):
-        leaves[i] = v
-    return jax.tree.unflatten(treedef, leaves)
+    return jax.lax.optimization_barrier(tree)
 
 
 def joint_dynamics(
@@ -398,12 +409,13 @@ def dls_damping(J: jax.Array, threshold: float, k0: float) -> jax.Array:
     """k² of the damped least-squares inverse: 0 above the manipulability threshold w₀,
     k₀²(1 − w/w₀)² below it (Nakamura; Buss, 'Introduction to inverse kinematics with Jacobian
     transpose, pseudoinverse and damped least squares methods', 2004). w = √det(J Jᵀ)."""
-    w = safe_sqrt(linalg.spd_det(mm(J, J.T)))
+    w = manipulability(J)
     ratio = jnp.where(threshold > 0, w / jnp.maximum(threshold, 1e-30), 1.0)
     return jnp.where(ratio < 1.0, (k0 * (1.0 - ratio)) ** 2, 0.0)
 
 
 def manipulability(J: jax.Array) -> jax.Array:
+    """Yoshikawa's w = √det(J Jᵀ)."""
     return safe_sqrt(linalg.spd_det(mm(J, J.T)))
 
 
