@@ -1,0 +1,107 @@
+"""The ``vacjax paper`` command: its options, and the run that writes the gallery, REPORT.md,
+verdicts.json and metrics.npz under both readings."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from vacjax import provenance
+from vacjax.setup import config as config_lib
+from vacjax.setup.scenarios import paper as ps
+from vacjax.sim.metrics import UNITS
+
+from . import readings
+from .claims import OVERSHOOT, POS_TRACKS, TRACKS, bootstrap_ci, build_claims
+from .gallery import FIG17, FIG_TITLES, _plot_columns, plot_fig17
+from .report import SUMMARY_METRICS
+from .run import QUICK_INSTANCES, load_configs, run_all
+
+
+def register(sub) -> None:
+    p = sub.add_parser("paper", help="reproduce the paper: figure gallery + claims C1–C14 over "
+                                     "randomised instances (REPORT.md)")
+    p.add_argument("--out", default="out/paper", help="output directory")
+    p.add_argument("--instances", type=int, default=None,
+                   help=f"randomised instances per scenario (default 256; --quick {QUICK_INSTANCES})")
+    p.add_argument("--record", type=int, default=16,
+                   help="randomised instances per scenario whose trajectories are recorded")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the draws")
+    p.add_argument("--quick", action="store_true",
+                   help="few instances, short horizons (CI smoke run; verdicts not meaningful)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    from vacjax.studies import figures
+
+    figures.add_format_argument(p)
+    p.set_defaults(func=main)
+
+
+def main(args) -> int:
+    n = args.instances if args.instances is not None else (QUICK_INSTANCES if args.quick else 256)
+    if n < 2:
+        raise config_lib.ConfigError(f"--instances {n!r}: expected at least 2 instances")
+    if args.record < 1:
+        raise config_lib.ConfigError(f"--record {args.record!r}: expected at least 1")
+    if not 0 <= args.seed < 2**63:
+        raise config_lib.ConfigError(f"--seed {args.seed!r}: expected an integer in [0, 2**63)")
+    from vacjax import outputs
+
+    n_record = min(args.record, n)
+    out = outputs.check_dir(args.out)
+    with outputs.exclusive(out, "paper output"):
+        return _main_locked(args, n, n_record, out)
+
+
+def _main_locked(args, n: int, n_record: int, out: pathlib.Path) -> int:
+    from vacjax.studies import sweep
+
+    t_start = time.perf_counter()
+    cfgs = load_configs(ps.ALL, args.quick)  # every config error before any work
+    for cfg in cfgs.values():
+        sweep.check_batch_memory("--instances", n, cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    results = readings.run_readings(
+        lambda *a, **kw: run_all(*a, **kw, progress=not args.no_progress),
+        cfgs, n, n_record, args.seed, args.quick, log)
+    np.savez_compressed(out / "metrics.npz", **{
+        f"{rd}/{name}/{k}": v for rd, res_rd in results.items() for name, res in res_rd.items()
+        for k, v in res.metrics.items()})
+    t0 = time.perf_counter()
+    exp = results["experiment-like"]
+    for fig, names in ps.FIGURES.items():
+        _plot_columns(exp, names, out / fig, FIG_TITLES[fig], args.format)
+    ideal_names = set(readings.idealised_configs(cfgs))
+    (out / "idealised").mkdir(exist_ok=True)
+    for fig, names in ps.FIGURES.items():
+        if ideal_names & set(names):
+            _plot_columns(results["idealised"], names, out / "idealised" / fig,
+                          FIG_TITLES[fig] + " (idealised)", args.format)
+    plot_fig17(exp, out / "fig17", args.format)
+    plot_fig17(results["idealised"], out / "idealised" / "fig17", args.format)
+    log(f"  figures {time.perf_counter() - t0:.1f} s")
+    claims = {rd: build_claims(results[rd]) for rd in readings.READINGS}
+    short = {rd: {c.id: c.verdict()[0] for c in claims[rd]} for rd in readings.READINGS}
+    ablation = readings.ablate(run_all, build_claims, cfgs, results, short, n, args.seed,
+                               args.quick, log)
+    meta = dict(instances=n, recorded=n if args.quick else n_record, seed=args.seed,
+                format=args.format,
+                quick=args.quick, wall_s=time.perf_counter() - t_start,
+                device=f"{provenance.device()} ({provenance.provenance()['host']})")
+    thresholds = ("Thresholds used by absolute tests: \"tracks\" = vel_rmse < "
+                  f"{TRACKS} m/s (10 % of ẋ_max); \"overshoots\" = overspeed_max > {OVERSHOOT} "
+                  f"m/s; position tracking = RMS < {POS_TRACKS} m.")
+    verdicts = readings.write_report(out, results, claims, ablation, meta, SUMMARY_METRICS,
+                                     UNITS, bootstrap_ci, FIG17, thresholds)
+    (out / "verdicts.json").write_text(json.dumps(
+        {"meta": meta, "claims": verdicts}, indent=1, default=float) + "\n")
+    for cid, v in verdicts.items():
+        log(f"  {cid}: idealised {v['idealised']['verdict']}; experiment-like "
+            f"{v['experiment-like']['verdict']}")
+    log(f"vacjax paper: wrote {out}/REPORT.md, {len(ps.FIGURES) + 1} figures "
+        f"({time.perf_counter() - t_start:.0f} s)")
+    return 0

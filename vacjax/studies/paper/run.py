@@ -1,0 +1,157 @@
+"""Running the paper's scenarios: the randomised instances, the recording programs compiled
+two at a time, and every scenario's per-instance metrics and recorded trajectories
+(:class:`Result`)."""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vacjax import compile_progress, provenance, types
+from vacjax.setup import assemble
+from vacjax.setup import config as config_lib
+from vacjax.setup import randomize
+from vacjax.sim import rollout
+from vacjax.setup.scenarios import paper as ps
+
+
+QUICK_DURATION = {"planar2": 0.6, "gen3_planar3": 0.6}  # s
+QUICK_INSTANCES = 8
+
+
+@dataclasses.dataclass
+class Result:
+    """One scenario's outcome. ``metrics``: name → (N,) per-instance values; ``traj``: record key
+    → (1 + n_sub, T, ...) with index 0 the nominal instance; ``sub_metrics`` like ``metrics`` for
+    the recorded instances."""
+
+    cfg: config_lib.Config
+    metrics: dict[str, np.ndarray]
+    traj: dict[str, np.ndarray]
+    sub_metrics: dict[str, np.ndarray]
+
+
+def load_configs(names, quick: bool) -> dict[str, config_lib.Config]:
+    cfgs = {}
+    for name in names:
+        cfg = config_lib.load(name)
+        if quick:
+            cfg = cfg.replace(**{"sim.duration": QUICK_DURATION[cfg["sim.model"]]})
+        cfgs[name] = cfg
+    return cfgs
+
+
+def draw_instances(cfg: config_lib.Config, n: int, seed: int) -> types.Instance:
+    """N randomised instances of a paper scenario (same keys for every scenario, so comparisons
+    between scenarios are paired). The controller keeps the configured believed masses while the
+    true masses are jittered: the model is fixed, the world varies."""
+    dist = ps.distribution(cfg.scenario)
+    keys = randomize.cell_keys(seed, 0, np.arange(n))
+    inst = randomize.draw_batch(cfg, dist, keys)
+    nominal = assemble.instance_from_config(cfg)
+    return inst.replace(model_scale=jnp.broadcast_to(nominal.model_scale, inst.model_scale.shape))
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *a: jnp.concatenate(a, axis=0), *trees)
+
+
+def _tile(tree, n):
+    return jax.tree.map(lambda a: jnp.broadcast_to(a, (n,) + jnp.shape(a)), tree)
+
+
+def _setup(cfg, record_every):
+    s = assemble.setup_from_config(cfg, record_every=record_every)
+    # Sensor noise with zero std is an exact no-op (x + 0·n), so every Gen3 scenario draws it and
+    # the simulation and experiment-like scenarios that differ only in numbers share a program.
+    return dataclasses.replace(s, noisy=True) if cfg["sim.model"] == "gen3_planar3" else s
+
+
+def _aot(setup, params, inst, opt_level):
+    """Lowered batched run (compiled later, possibly in a thread) — the recording program."""
+    def one(p, i):
+        m, traj, _ = rollout.run(setup, p, i)
+        return m, traj
+
+    fn = jax.jit(jax.vmap(one, in_axes=(rollout.all_batched(params), rollout.all_batched(inst))))
+    lowered = fn.lower(params, inst)
+    opts = {} if opt_level is None else {"xla_backend_optimization_level": opt_level}
+    n = jax.tree.leaves(inst)[0].shape[0]
+    what = f"closed loop for {compile_progress.describe_batch(n, setup)}"
+    return lambda: compile_progress.compile_program(lowered, what=what, compiler_options=opts)
+
+
+def run_all(cfgs: dict[str, config_lib.Config], n: int, n_record: int, seed: int, quick: bool,
+            log=print, progress: bool = True) -> dict[str, Result]:
+    """Run every scenario: metrics of ``n`` instances (batched per shared Setup) and trajectories
+    of the nominal instance plus ``n_record`` draws."""
+    groups: dict[types.Setup, list[str]] = {}
+    for name, cfg in cfgs.items():
+        groups.setdefault(_setup(cfg, 0), []).append(name)
+    log(f"vacjax paper: {len(cfgs)} scenarios in {len(groups)} compiled groups, "
+        f"{n} instances each ({n_record} recorded) on {provenance.device()}")
+    draws = {name: draw_instances(cfg, n, seed) for name, cfg in cfgs.items()}
+    params = {name: assemble.params_from_config(cfg) for name, cfg in cfgs.items()}
+
+    # --- recording programs: nominal + subset, all groups traced, compiled two at a time -------
+    t0 = time.perf_counter()
+    log(f"  tracing {len(groups)} closed-loop programs …")
+    rec_jobs = []
+    for setup, names in groups.items():
+        k = n if quick else n_record
+        insts, prms = [], []
+        for name in names:
+            nominal = jax.tree.map(lambda a: a[None], assemble.instance_from_config(cfgs[name]))
+            insts.append(_stack([nominal, jax.tree.map(lambda a: a[:k], draws[name])]))
+            prms.append(_tile(params[name], 1 + k))
+        P, I = _stack(prms), _stack(insts)
+        rec_setup = dataclasses.replace(setup, record_every=1)
+        rec_jobs.append((names, 1 + k, P, I, _aot(rec_setup, P, I, 0 if quick else None)))
+    bar = compile_progress.bar(total=len(rec_jobs), desc="compiling", unit="program",
+                               disable=not progress)
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        futures = [pool.submit(job[4]) for job in rec_jobs]
+        for _ in concurrent.futures.as_completed(futures):
+            bar.update(1)
+        compiled = [f.result() for f in futures]
+    bar.close()
+    log(f"  recording programs traced and compiled in {time.perf_counter() - t0:.1f} s")
+
+    results: dict[str, Result] = {}
+    bar = compile_progress.bar(total=len(cfgs), desc="paper scenarios", unit="scenario",
+                               disable=not progress)
+    for (names, per, P, I, _), fn in zip(rec_jobs, compiled):
+        bar.set_postfix_str(", ".join(n.removeprefix("paper-") for n in names)[:40])
+        t0 = time.perf_counter()
+        m, traj = jax.block_until_ready(fn(P, I))
+        m = {k: np.asarray(v) for k, v in m.items()}
+        traj = {k: np.asarray(v) for k, v in traj.items()}
+        chunks = [m]
+        # The N instances go through the same compiled program, n_record draws per scenario at a
+        # time (each call is one vmapped batch): on a 2-core CPU a second, metrics-only program
+        # per group would cost more compile time than the recording overhead costs run time.
+        k = per - 1
+        for c in range(1, 0 if quick else -(-n // k)):
+            idx = np.minimum(np.arange(c * k, (c + 1) * k), n - 1)
+            I_c = _stack([_stack([jax.tree.map(lambda a: a[None], assemble.instance_from_config(
+                cfgs[name])), jax.tree.map(lambda a: a[idx], draws[name])]) for name in names])
+            m_c, _ = jax.block_until_ready(fn(P, I_c))
+            chunks.append({key: np.asarray(v) for key, v in m_c.items()})
+        for j, name in enumerate(names):
+            sl = slice(j * per + 1, (j + 1) * per)
+            sub_m = {key: v[sl] for key, v in m.items()}
+            full = {key: np.concatenate([ch[key][sl] for ch in chunks])[:n] for key in m}
+            results[name] = Result(cfgs[name], full,
+                                   {key: v[j * per:(j + 1) * per] for key, v in traj.items()},
+                                   sub_m)
+        bar.update(len(names))
+        bar.write(f"  {', '.join(names)}: {len(chunks) * len(names) * per} instance runs in "
+                  f"{time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    bar.close()
+    return results
