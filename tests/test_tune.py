@@ -187,7 +187,7 @@ def test_non_finite_step_is_rejected(spec, monkeypatch, tmp_path):
 
         return update, opt
 
-    monkeypatch.setattr(tune, "compiled_update", poisoned)
+    monkeypatch.setattr(tune.training, "compiled_update", poisoned)  # where train looks it up
     raw = _raw()
     raw["train"]["steps"] = 3
     ck = tune.train(tune.load_spec(raw), tmp_path, progress=False)

@@ -1,0 +1,56 @@
+"""The ``vacjax tune`` command: its options, the memory check of the batches, and the study's
+summary on stderr."""
+
+from __future__ import annotations
+
+import sys
+
+from vacjax import provenance
+
+from .heldout import heldout_summary
+from .spec import load_spec
+from .study import run_study
+
+
+def register(sub) -> None:
+    p = sub.add_parser("tune", help="tune gains by gradient descent through the batched loop")
+    p.add_argument("spec", help="tuning spec (TOML, see docs/tune.md)")
+    p.add_argument("--out", required=True, help="output directory (resumes if it holds a "
+                   "checkpoint of the same spec)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key of the spec's base config")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation")
+    from vacjax.studies import figures
+
+    figures.add_format_argument(p)
+    p.set_defaults(func=main)
+
+
+def main(args) -> int:
+    from vacjax import outputs
+
+    from vacjax.studies import sweep
+
+    spec = load_spec(args.spec, tuple(args.set))
+    out = outputs.check_dir(args.out)
+    # the backward pass keeps checkpointed segments as well: at least twice the forward need
+    sweep.check_batch_memory("train.batch", spec.train["batch"], spec.cfg, factor=2.0)
+    sweep.check_batch_memory("heldout.batch", spec.heldout["batch"], spec.cfg)
+    with outputs.exclusive(out, "tuning output"):
+        return _main_locked(args, spec)
+
+
+def _main_locked(args, spec) -> int:
+    print(f"vacjax tune: {len(spec.params)} trainable keys "
+          f"({', '.join(p.key for p in spec.params)}), batch {spec.train['batch']}, "
+          f"{spec.cfg['sim.duration']} s horizon, {spec.train['steps']} steps on "
+          f"{provenance.device()}", file=sys.stderr)
+    ck = run_study(spec, args.out, progress=not args.no_progress,
+                   evaluate_heldout=not args.no_eval, fmt=args.format)
+    if "evaluation" in ck:
+        for line in heldout_summary(ck["evaluation"]):
+            print(line, file=sys.stderr)
+    print(f"wrote {args.out}/gains.toml, config.toml, history.nc, loss.{args.format}"
+          f"{', evaluation.json' if 'evaluation' in ck else ''}", file=sys.stderr)
+    return 0

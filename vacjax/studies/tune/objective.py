@@ -1,0 +1,165 @@
+"""The differentiable objective: a scan of :func:`vacjax.sim.step.step` with a loss accumulator
+in the carry, in ``jax.checkpoint`` segments, vmapped over a batch and weighted into one loss."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Mapping, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vacjax import types
+from vacjax.setup import assemble
+from vacjax.setup import randomize
+from vacjax.sim import rollout
+from vacjax.sim import step as step_lib
+
+from .spec import TuneSpec
+from .trainable import Param, apply_z
+
+
+class LossAcc(NamedTuple):
+    """Running sums of one instance (scalars): ‖ẋ − ẋ_c‖² (m²/s²), smooth |Δu| (N), relative
+    overspeed², relative torque excess², steps after divergence; and, as diagnostics without
+    gradient, the axis-steps on the low-speed rule and on the power envelope (eq. 2, 5)."""
+
+    vel: jax.Array
+    tv: jax.Array
+    over: jax.Array
+    torque: jax.Array
+    dead: jax.Array
+    low_speed: jax.Array
+    envelope: jax.Array
+    u_prev: jax.Array  # (n,) last live control force, N, N·m
+
+
+TERMS = ("vel_mse", "chatter_tv", "overspeed", "torque", "diverged")
+
+
+def _loss_step(setup: types.Setup, plant, params: types.Params, inst: types.Instance,
+               chatter_eps: float, carry):
+    state, L = carry
+    new, rec, _ = step_lib.step(setup, plant, params, inst, state)
+    trans = np.array(plant.spec.translational)
+    active = (state.k >= setup.transient_steps).astype(L.vel.dtype)
+    live = ~rec.diverged
+    w = active * live.astype(L.vel.dtype)
+    e = jnp.where(trans, rec.xdot - rec.xdot_c, 0.0)
+    du = jnp.where(trans, rec.u - L.u_prev, 0.0)
+    tv = jnp.sum(jnp.sqrt(du * du + chatter_eps**2) - chatter_eps)
+    tv = tv * (state.k > 0)
+    over = jnp.sum(jnp.where(trans, jax.nn.relu(jnp.abs(rec.xdot) / params.xdot_max - 1.0),
+                             0.0) ** 2)
+    lim = params.torque_limit
+    has = lim > 0
+    excess = jax.nn.relu(jnp.abs(rec.tau_cmd) / jnp.where(has, lim, 1.0) - 1.0)
+    torque = jnp.sum(jnp.where(has, excess, 0.0) ** 2)
+    v_rel = jax.lax.stop_gradient(rec.xdot - rec.xdot_r)  # what D of eq. 2 sees
+    power = jnp.abs(jax.lax.stop_gradient(rec.f_meas) * v_rel)
+    L = LossAcc(
+        vel=L.vel + w * jnp.sum(e * e),
+        tv=L.tv + w * tv,
+        over=L.over + w * over,
+        torque=L.torque + w * torque,
+        dead=L.dead + active * (1.0 - live.astype(L.vel.dtype)),
+        low_speed=L.low_speed + jnp.sum(trans & (jnp.abs(v_rel) < params.xdot_min)),
+        envelope=L.envelope + jnp.sum(trans & (power > params.f_n * params.xdot_max)),
+        u_prev=jnp.where(live, rec.u, L.u_prev),
+    )
+    # The study metrics are not accumulated: their norms (√ at 0) and histograms would put NaN
+    # into the backward pass through zero cotangents, and the loss does not need them.
+    return new, L
+
+
+def instance_terms(setup: types.Setup, params: types.Params, inst: types.Instance,
+                   chatter_eps: float, segment: int) -> dict[str, jax.Array]:
+    """Raw loss terms of one instance: vel_mse (m²/s²), chatter_tv (N/s, smooth), overspeed and
+    torque (dimensionless, mean per step), diverged (fraction of steps). Differentiable; the scan
+    is split into ``jax.checkpoint``-ed segments of ``segment`` steps (0: no checkpointing)."""
+    plant = rollout.plant_for(setup)
+    state = rollout.init_state(setup, plant, params, inst)
+    dtype = state.qpos.dtype
+    z = jnp.zeros((), dtype)
+    carry = (state, LossAcc(z, z, z, z, z, z, z, jnp.zeros((plant.n,), dtype)))
+    body = lambda c, _: (_loss_step(setup, plant, params, inst, chatter_eps, c), None)
+    n = setup.n_steps
+    if segment > 0 and segment < n:
+        n_seg, rem = divmod(n, segment)
+
+        @jax.checkpoint
+        def seg(c):
+            return jax.lax.scan(body, c, None, length=segment)[0]
+
+        carry, _ = jax.lax.scan(lambda c, _: (seg(c), None), carry, None, length=n_seg)
+        if rem:
+            carry, _ = jax.lax.scan(body, carry, None, length=rem)
+    else:
+        carry, _ = jax.lax.scan(body, carry, None, length=n)
+    _, L = carry
+    n_active = max(n - setup.transient_steps, 1)
+    n_t = int(sum(plant.spec.translational))
+    return {
+        "vel_mse": L.vel / n_active,
+        "chatter_tv": L.tv / (n_active * setup.dt),
+        "overspeed": L.over / n_active,
+        "torque": L.torque / n_active,
+        "diverged": L.dead / n_active,
+        "frac_low_speed": L.low_speed / (n * n_t),
+        "frac_envelope": L.envelope / (n * n_t),
+    }
+
+
+def batch_terms(setup, params, inst, chatter_eps, segment):
+    """Batch means of :func:`instance_terms` (instances vmapped, params shared)."""
+    terms = jax.vmap(lambda i: instance_terms(setup, params, i, chatter_eps, segment))(inst)
+    return {k: jnp.mean(v) for k, v in terms.items()}
+
+
+def combine(terms: Mapping[str, jax.Array], weights: Mapping[str, float],
+            norms: Mapping[str, float]) -> jax.Array:
+    """Weighted sum of the terms, vel_mse and chatter_tv divided by their reference values."""
+    total = 0.0
+    for k in TERMS:
+        total = total + weights[k] * terms[k] / norms.get(k, 1.0)
+    return total
+
+
+def _weights(objective):
+    return {k: float(objective[k]) for k in TERMS}
+
+
+@dataclasses.dataclass(frozen=True)
+class _Static:
+    """Everything that shapes the compiled objective (hashable → compile cache key)."""
+
+    setup: types.Setup
+    params: tuple[Param, ...]
+    chatter_eps: float
+    segment: int
+
+
+def objective_fn(static: _Static):
+    """loss(z, base_params, inst, weights, norms) → (loss, terms). Pure."""
+
+    def loss(z, base, inst, weights, norms):
+        params = apply_z(static.params, base, z)
+        terms = batch_terms(static.setup, params, inst, static.chatter_eps, static.segment)
+        return combine(terms, weights, norms), terms
+
+    return loss
+
+
+def _segment(train, n_steps):
+    seg = int(train["segment"])
+    return seg if seg > 0 else max(int(round(math.sqrt(n_steps))), 1)
+
+
+def static_of(spec: TuneSpec) -> _Static:
+    setup = assemble.setup_from_config(spec.cfg, record_every=0)
+    setup = dataclasses.replace(setup, noisy=randomize.is_noisy(spec.cfg, spec.dist),
+                                fidelity=randomize.fidelity_setup(spec.cfg, spec.dist))
+    return _Static(setup, spec.params, float(spec.objective["chatter_eps"]),
+                   _segment(spec.train, setup.n_steps))

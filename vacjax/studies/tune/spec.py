@@ -1,0 +1,158 @@
+"""The tuning spec: the ``[objective]``, ``[train]`` and ``[heldout]`` tables as schema fields,
+and a TOML spec read and validated into a :class:`TuneSpec` before anything is traced."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+from typing import Any, Mapping
+
+import numpy as np
+
+from vacjax.setup import config as config_lib
+from vacjax.setup import randomize
+from vacjax.setup import schema
+from vacjax.setup.config import ConfigError
+from vacjax.setup.schema import Field
+
+from .trainable import Param, parse_params
+
+
+SCHEDULES = ("constant", "cosine")
+
+# The spec's tables as schema fields (listed by ``vacjax config --list`` and docs/config.md).
+OBJECTIVE_FIELDS: dict[str, Field] = {
+    "vel_mse": Field("float", 1.0, "weight of mean ‖ẋ − ẋ_c‖² (over its value at the initial "
+                     "gains when normalize)", min=0.0),
+    "chatter_tv": Field("float", 0.0, "weight of the smooth total variation of u per second",
+                        min=0.0),
+    "overspeed": Field("float", 0.0, "weight of mean Σ relu(|ẋ_i|/ẋ_max,i − 1)²", min=0.0),
+    "torque": Field("float", 0.0, "weight of mean Σ relu(|τ_cmd,j|/τ_lim,j − 1)²", min=0.0),
+    "diverged": Field("float", 10.0, "weight of the fraction of steps after divergence",
+                      min=0.0),
+    "chatter_eps": Field("float", 1e-3, "ε of the smooth |Δu| = √(Δu² + ε²) − ε", units="N",
+                         gt=0.0),
+    "normalize": Field("bool", True, "divide vel_mse and chatter_tv by their batch means at "
+                       "the initial gains (dimensionless weights)"),
+}
+TRAIN_FIELDS: dict[str, Field] = {
+    "seed": Field("int", 0, "seed of the training instances", min=0),
+    "batch": Field("int", 16, "instances per optimiser step", min=1),
+    "duration": Field("float", 1.0, "training horizon", units="s", gt=0.0),
+    "steps": Field("int", 100, "optimiser steps", min=1),
+    "lr": Field("float", 0.05, "peak learning rate of Adam (on the unconstrained z)", gt=0.0),
+    "schedule": Field("str", "cosine", "learning-rate schedule (cosine: warm-up, then decay to "
+                      "end_lr_frac·lr)", choices=SCHEDULES),
+    "warmup": Field("int", 5, "warm-up steps of the cosine schedule", min=0),
+    "end_lr_frac": Field("float", 0.1, "final learning rate as a fraction of lr", min=0.0),
+    "clip": Field("float", 1.0, "global-norm gradient clip (0: off)", min=0.0),
+    "checkpoint_every": Field("int", 10, "optimiser steps between checkpoints", min=0),
+    "segment": Field("int", 0, "simulation steps per jax.checkpoint segment (0: √n_steps)",
+                     units="steps", min=0),
+    "patience": Field("int", 0, "early stop after that many steps without improvement (0: off)",
+                      min=0),
+    "min_delta": Field("float", 1e-4, "relative improvement that resets the patience", min=0.0),
+    "resample": Field("bool", False, "a fresh batch every step from (seed, step)"),
+    "log_every": Field("int", 1, "steps between progress updates", min=1),
+}
+HELDOUT_FIELDS: dict[str, Field] = {
+    "seed": Field("int", 1001, "seed of the held-out instances (≠ train.seed)", min=0),
+    "batch": Field("int", 64, "held-out instances (≥ 30 for a trustworthy 95 % CI)", min=2),
+    "duration": Field("float", 0.0, "held-out horizon (0: the training horizon)", units="s",
+                      min=0.0),
+}
+OBJECTIVE_KEYS = {k: f.default for k, f in OBJECTIVE_FIELDS.items()}
+TRAIN_KEYS = {k: f.default for k, f in TRAIN_FIELDS.items()}
+HELDOUT_KEYS = {k: f.default for k, f in HELDOUT_FIELDS.items()}
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneSpec:
+    cfg: config_lib.Config  # base config with the train horizon
+    dist: dict
+    params: tuple[Param, ...]
+    objective: dict
+    train: dict
+    heldout: dict
+    heldout_dist: dict
+    text: str  # canonical JSON of the spec (for the resume check)
+
+    @property
+    def digest(self) -> str:
+        return hashlib.sha256(self.text.encode()).hexdigest()[:16]
+
+
+def load_spec(source: str | os.PathLike | Mapping[str, Any],
+              overrides: tuple[str, ...] = ()) -> TuneSpec:
+    """Read and validate a tuning spec (a TOML path or an already-parsed mapping). Every error
+    is a :class:`ConfigError` raised here, before anything is traced."""
+    if isinstance(source, Mapping):
+        raw = dict(source)
+    else:
+        import tomllib
+
+        path = pathlib.Path(source)
+        if not path.exists():
+            raise ConfigError(f"tune spec {str(path)!r}: file not found")
+        try:
+            raw = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"tune spec {str(path)!r}: not valid TOML ({e})") from None
+    known = ("scenario", "config", "random", "params", "objective", "train", "heldout")
+    for k in raw:
+        if k not in known:
+            raise schema.unknown_key(f"tune spec: {k}", raw[k], known, what="top-level key",
+                                     key=k)
+    if "params" not in raw:
+        raise ConfigError("tune spec: missing [params] (which gains to train)")
+    train = schema.check_table("train", raw.get("train", {}), TRAIN_FIELDS)
+    heldout_raw = dict(raw.get("heldout", {}))
+    heldout_random = heldout_raw.pop("random", None)
+    heldout = schema.check_table("heldout", heldout_raw, HELDOUT_FIELDS)
+    objective = schema.check_table("objective", raw.get("objective", {}), OBJECTIVE_FIELDS)
+    if train["schedule"] not in SCHEDULES:
+        raise ConfigError(f"train.schedule = {train['schedule']!r}: expected one of "
+                          f"{list(SCHEDULES)}")
+    for k in ("batch", "steps"):
+        if train[k] < 1:
+            raise ConfigError(f"train.{k} = {train[k]!r}: expected at least 1")
+    for name, table in (("train", train), ("heldout", heldout)):
+        if not table["seed"] < 2**63:
+            raise ConfigError(f"{name}.seed = {table['seed']!r}: expected an integer in "
+                              f"[0, 2**63)")
+    if heldout["batch"] < 2:
+        raise ConfigError(f"heldout.batch = {heldout['batch']!r}: expected at least 2 "
+                          f"(for confidence intervals)")
+    if not train["duration"] > 0 or not train["lr"] > 0:
+        raise ConfigError(f"train.duration = {train['duration']!r}, train.lr = "
+                          f"{train['lr']!r}: expected positive numbers")
+    if heldout["seed"] == train["seed"]:
+        raise ConfigError(f"heldout.seed = {heldout['seed']!r}: expected a seed different from "
+                          f"train.seed (the held-out batch must not be the training batch)")
+    scenario = raw.get("scenario")
+    if scenario is not None and not isinstance(scenario, str):
+        raise ConfigError(f"scenario = {scenario!r}: expected a scenario name")
+    cfg_over = config_lib.flatten(raw.get("config", {}))
+    cfg_over["sim.duration"] = train["duration"]
+    cfg = config_lib.load(scenario, (), {**cfg_over, **dict(
+        config_lib.parse_override(o) for o in overrides)})
+    # validated now (errors before any work); kept raw, as randomize's functions take them
+    dist = dict(raw.get("random", {}))
+    heldout_dist = dict(heldout_random if heldout_random is not None else dist)
+    for name, d in (("random", dist), ("heldout.random", heldout_dist)):
+        randomize.validate(d, cfg)
+        try:  # one draw: catches what only the profile generator checks (e.g. knots vs horizon)
+            randomize.draw_batch(cfg, d, randomize.cell_keys(0, 0, np.arange(1)))
+        except ValueError as e:
+            if isinstance(e, ConfigError):
+                raise
+            raise ConfigError(f"[{name}] = {d!r}: {e}") from None
+    params = parse_params(raw["params"], cfg)
+    if cfg.n_steps <= int(round(cfg["metrics.transient"] / cfg["sim.dt"])):
+        raise ConfigError(f"train.duration = {train['duration']!r}: expected a horizon longer "
+                          f"than metrics.transient = {cfg['metrics.transient']!r} s")
+    text = json.dumps({"spec": raw, "overrides": list(overrides)}, sort_keys=True, default=str)
+    return TuneSpec(cfg, dist, params, objective, train, heldout, heldout_dist, text)
