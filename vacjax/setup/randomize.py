@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vacjax.sim import forces
+from vacjax.sim import programs
 from vacjax.setup.assemble import (  # noqa: F401  (SEED_MAX, seed_key re-exported)
     SEED_MAX, facts, fidelity_from_config, instance_from_config, link_masses,
     profile_from_config, seed_key,
@@ -140,9 +141,9 @@ def validate(dist: Mapping[str, Any], cfg: Config) -> dict[str, Any]:
     return out
 
 
-def _draw_human(cfg: Config, d: Mapping[str, Any], key: jax.Array, arm, wall, dtype):
+def _draw_human(translational, d: Mapping[str, Any], key: jax.Array, arm, wall, dtype):
     """The human and surface keys of a draw: (arm, wall)."""
-    trans = jnp.asarray(cfg.spec.translational)
+    trans = jnp.asarray(translational)
     keys = jax.random.split(key, len(HUMAN_RANGES) + 1)
 
     def sample(k, name):
@@ -231,6 +232,34 @@ def nominal(cfg: Config) -> Nominal:
     )
 
 
+class DrawContext(NamedTuple):
+    """What a draw reads of its config: hashable, so every config with the same context (cells
+    that differ in gains, say) shares one compiled batch draw (:func:`draw_batch`)."""
+
+    profile: str  # force.profile
+    random_profile: tuple | None  # force.params (with its axes) of a 'random' profile, sorted
+    duration: float  # s
+    dt: float  # s
+    axes: tuple  # force axes of the random family
+    translational: tuple  # per task row
+
+
+def _frozen(v):
+    return tuple(_frozen(x) for x in v) if isinstance(v, (list, tuple)) else v
+
+
+def context(cfg: Config) -> DrawContext:
+    """The :class:`DrawContext` of a config."""
+    axes = tuple(cfg["force.axes"] or (cfg["force.axis"],))
+    random_profile = None
+    if cfg["force.profile"] == "random":
+        p = dict(cfg["force.params"])
+        p.setdefault("axes", axes)
+        random_profile = tuple(sorted((k, _frozen(v)) for k, v in p.items()))
+    return DrawContext(cfg["force.profile"], random_profile, float(cfg["sim.duration"]),
+                       float(cfg["sim.dt"]), axes, tuple(bool(t) for t in facts(cfg).translational))
+
+
 def draw(
     cfg: Config, dist: Mapping[str, Any], key: jax.Array, base: Nominal | None = None
 ) -> Instance:
@@ -238,7 +267,12 @@ def draw(
     :func:`nominal` ``(cfg)``). Pure in ``key`` (vmap it over keys for a batch: see
     :func:`draw_batch`)."""
     d = validate(dist, cfg) if "force_max_slope" not in dist else dict(dist)
-    base = nominal(cfg) if base is None else base
+    return _draw(context(cfg), d, key, nominal(cfg) if base is None else base,
+                 cfg["plant.mass_error_scale"])
+
+
+def _draw(ctx: DrawContext, d: Mapping[str, Any], key: jax.Array, base: Nominal,
+          mass_error_scale) -> Instance:
     inst = base.instance
     dtype = inst.q0.dtype
     nominal_m = jnp.asarray(base.nominal_masses, dtype)
@@ -256,14 +290,15 @@ def draw(
             mask = np.zeros(n_links, bool)
             mask[list(d["model_error_links"])] = True
             r = jnp.where(mask, r, 1.0)
-        s = cfg["plant.mass_error_scale"]
-        ratio = r**s
+        ratio = r**mass_error_scale
     believed = true * ratio
 
     profile = inst.profile
-    if cfg["force.profile"] == "random":  # the config's own random profile is drawn per key
+    n_axes = inst.ft_noise_std.shape[0]
+    if ctx.profile == "random":  # the config's own random profile is drawn per key
         profile = jax.tree.map(
-            lambda a: jnp.asarray(a, dtype), profile_from_config(cfg, key)
+            lambda a: jnp.asarray(a, dtype),
+            forces.random_profile(key, n_axes, duration=ctx.duration, **dict(ctx.random_profile)),
         )
     if d["force"] == "perturb":
         profile = forces.perturb_profile(
@@ -272,13 +307,13 @@ def draw(
         )
     elif d["force"] == "random":
         profile = forces.random_profile(
-            k_force, inst.ft_noise_std.shape[0], duration=cfg["sim.duration"],
-            axes=cfg["force.axes"] or (cfg["force.axis"],), amplitude=d["force_amplitude"],
-            max_slope=d["force_max_slope"], bandwidth_hz=d["force_bandwidth_hz"],
+            k_force, n_axes, duration=ctx.duration, axes=ctx.axes,
+            amplitude=d["force_amplitude"], max_slope=d["force_max_slope"],
+            bandwidth_hz=d["force_bandwidth_hz"],
         )
     profile = jax.tree.map(lambda a: a.astype(dtype), profile)
 
-    trans = jnp.asarray(facts(cfg).translational)
+    trans = jnp.asarray(ctx.translational)
     ft = inst.ft_noise_std
     if d["ft_noise_std"] is not None:
         lo, hi = d["ft_noise_std"]
@@ -293,10 +328,11 @@ def draw(
         q0 = q0 + jax.random.uniform(k_q0, q0.shape, dtype, -a, a)
     arm, wall = inst.human, inst.wall
     if any(d[k] is not None for k in HUMAN_RANGES) or d["human_target_jitter"] > 0:
-        arm, wall = _draw_human(cfg, d, jax.random.fold_in(key, 12), arm, wall, dtype)
+        arm, wall = _draw_human(ctx.translational, d, jax.random.fold_in(key, 12), arm, wall,
+                                dtype)
     fidelity = inst.fidelity
     if any(d.get(k) is not None for k in FIDELITY_KEYS):
-        fidelity = _draw_fidelity(fidelity, d, jax.random.fold_in(key, 0x5E45), cfg["sim.dt"])
+        fidelity = _draw_fidelity(fidelity, d, jax.random.fold_in(key, 0x5E45), ctx.dt)
     return inst.replace(
         human=arm,
         wall=wall,
@@ -322,13 +358,21 @@ def is_noisy(cfg: Config, dist: Mapping[str, Any]) -> bool:
 
 
 def draw_batch(cfg: Config, dist: Mapping[str, Any], keys: jax.Array) -> Instance:
-    """A batch of instances, one per key (``keys``: a typed key array of shape (B,))."""
+    """A batch of instances, one per key (``keys``: a typed key array of shape (B,)). One
+    compiled draw per (:class:`DrawContext`, distribution): a sweep's cells reuse it."""
     d = validate(dist, cfg)
-    base = nominal(cfg)
-    return jax.vmap(lambda k: draw(cfg, d, k, base))(keys)
+    ctx = context(cfg)
+    fn = programs.cached(
+        ("draw", ctx, repr(sorted(d.items()))),
+        lambda: jax.jit(jax.vmap(lambda base, s, k: _draw(ctx, d, k, base, s),
+                                 in_axes=(None, None, 0))),
+    )
+    # the exponent is traced: a sweep over it shares the program (and no pow → sqrt rewrite)
+    return fn(nominal(cfg), np.asarray(cfg["plant.mass_error_scale"], np.float32), keys)
 
 
 def cell_keys(seed: int, cell: int, indices: np.ndarray) -> jax.Array:
     """Keys of the given instance indices of one grid cell."""
-    base = jax.random.fold_in(seed_key(seed), cell)
-    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(indices, jnp.uint32))
+    fold = programs.cached(("cell_keys",), lambda: jax.jit(
+        lambda base, idx: jax.vmap(lambda i: jax.random.fold_in(base, i))(idx)))
+    return fold(jax.random.fold_in(seed_key(seed), cell), np.asarray(indices, np.uint32))

@@ -576,7 +576,6 @@ def _call_inputs(plan: Plan, units: Sequence[tuple[int, int]]):
     (:func:`_slot`), each row with its own cell's Params; a short call is padded by repeating
     its last chunk, so every call of a group runs the same compiled program."""
     import jax
-    import jax.numpy as jnp
 
     from vacjax.setup import assemble
     from vacjax.setup import randomize
@@ -590,16 +589,15 @@ def _call_inputs(plan: Plan, units: Sequence[tuple[int, int]]):
         by_cell.setdefault(cell, []).append(_slot(plan, block)[0])
         order.append((cell, len(by_cell[cell]) - 1))
     insts, params = {}, {}
-    for cell, slots in by_cell.items():  # one draw per cell of the call
+    for cell, slots in by_cell.items():  # one compiled draw per cell of the call
         keys = randomize.cell_keys(spec.seed, cell, np.concatenate(slots))
-        insts[cell] = randomize.draw_batch(plan.configs[cell], spec.random, keys)
-        params[cell] = assemble.params_from_config(plan.configs[cell])
-
-    def rows_of(cell, k):
-        return jax.tree.map(lambda a: a[k * per:(k + 1) * per], insts[cell])
-
-    inst = jax.tree.map(lambda *a: jnp.concatenate(a, axis=0), *[rows_of(c, k) for c, k in order])
-    prm = jax.tree.map(lambda *a: jnp.repeat(jnp.stack(a), per, axis=0),
+        insts[cell] = jax.device_get(randomize.draw_batch(plan.configs[cell], spec.random, keys))
+        params[cell] = jax.device_get(assemble.params_from_config(plan.configs[cell]))
+    # assembled on the host: thousands of small device ops would cost more than the call
+    inst = jax.tree.map(lambda *a: np.concatenate(a, axis=0),
+                        *[jax.tree.map(lambda a: a[k * per:(k + 1) * per], insts[c])
+                          for c, k in order])
+    prm = jax.tree.map(lambda *a: np.repeat(np.stack(a), per, axis=0),
                        *[params[c] for c, _ in order])
     return prm, inst
 

@@ -1,0 +1,62 @@
+"""The compiled batch draw: the same instances as the per-key draw, one program per draw context."""
+
+import jax
+import numpy as np
+import pytest
+
+from vacjax.setup import config, randomize
+from vacjax.sim import programs
+
+DIST = {"true_mass_jitter": 0.1, "model_error": 1.5, "force": "perturb", "q0_jitter": 0.02,
+        "ft_noise_std": [0.0, 0.3], "accel_delay": [1, 3], "friction_scale": [0.5, 1.5]}
+
+
+ROUNDING = 4 * float(np.finfo(np.float32).eps)
+
+
+def _eager(cfg, dist, keys):
+    d = randomize.validate(dist, cfg)
+    base = randomize.nominal(cfg)
+    return jax.vmap(lambda k: randomize.draw(cfg, d, k, base))(keys)
+
+
+def _assert_same(a, b, rtol=0.0):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=rtol)
+
+
+@pytest.mark.parametrize("scenario,dist", [
+    ("paper-fig8-leading", DIST),
+    ("paper-fig8-leading", {"force": "random", "model_error": 2.0}),
+])
+def test_compiled_batch_draw_equals_per_key_draws(scenario, dist):
+    cfg = config.load(scenario)
+    keys = randomize.cell_keys(7, 3, np.arange(5))
+    _assert_same(randomize.draw_batch(cfg, dist, keys), _eager(cfg, dist, keys))
+
+
+def test_configs_differing_in_gains_share_one_draw_program_and_others_do_not():
+    cfg = config.load("paper-fig8-leading")
+    keys = randomize.cell_keys(0, 0, np.arange(4))
+    randomize.draw_batch(cfg, DIST, keys)
+    n = len(programs._CACHE)
+    stiffer = cfg.replace(**{"controller.K": 123.0, "admittance.M": 3.0})
+    _assert_same(randomize.draw_batch(stiffer, DIST, keys), randomize.draw_batch(cfg, DIST, keys))
+    assert len(programs._CACHE) == n
+    # the model-error exponent is an argument of the program, not a stale constant
+    scaled = cfg.replace(**{"plant.mass_error_scale": 0.5})
+    got = randomize.draw_batch(scaled, DIST, keys)
+    assert len(programs._CACHE) == n
+    # to rounding: compiled, XLA rewrites pow(exp(a), s) as exp(a·s)
+    np.testing.assert_allclose(got.model_scale, _eager(scaled, DIST, keys).model_scale,
+                               rtol=ROUNDING)
+    assert not np.allclose(got.model_scale, randomize.draw_batch(cfg, DIST, keys).model_scale)
+    # a key the draw reads (the horizon of the random family) makes a new program
+    longer = cfg.replace(**{"sim.duration": 2 * cfg["sim.duration"]})
+    dist = {"force": "random"}
+    randomize.draw_batch(cfg, dist, keys)
+    n = len(programs._CACHE)
+    # to rounding: the compiled knot times fuse differently from the per-op ones
+    _assert_same(randomize.draw_batch(longer, dist, keys), _eager(longer, dist, keys),
+                 rtol=ROUNDING)
+    assert len(programs._CACHE) == n + 1
