@@ -31,6 +31,15 @@ def _signature(args) -> tuple:
                           for x in leaves)
 
 
+_compile_s = 0.0
+
+
+def compile_seconds() -> float:
+    """Seconds this process has spent in :func:`compile_program`'s compiles (lower + compile):
+    the studies subtract it to report throughput with compile excluded."""
+    return _compile_s
+
+
 def compile_program(fn: Callable, *args, what: str, key: Hashable | None = None,
                     compiler_options: dict | None = None, quiet: bool = False) -> Callable:
     """``fn`` (a ``jax.jit`` function, or an already lowered ``jax.stages.Lowered``, then
@@ -42,11 +51,13 @@ def compile_program(fn: Callable, *args, what: str, key: Hashable | None = None,
     if lowered is None and not hasattr(fn, "lower"):
         return fn
     def build():
+        global _compile_s
         if not quiet:
             log(f"compiling {what} …")
         t0 = time.perf_counter()
         low = lowered if lowered is not None else fn.lower(*args)
         compiled = low.compile(compiler_options) if compiler_options else low.compile()
+        _compile_s += time.perf_counter() - t0
         if not quiet:
             log(f"compiled {what} in {time.perf_counter() - t0:.1f} s")
         return compiled

@@ -1243,20 +1243,16 @@ def _run_locked(spec, store, chunk, memory_mb, cells, fail_after_chunks, progres
     t_io = 0.0
     bar = tqdm(total=total, initial=skipped, unit="inst", desc=f"sweep {spec.name}",
                disable=not progress, dynamic_ncols=True, smoothing=0.1, file=sys.stderr)
-    t_compute = t_warm = 0.0
-    warm_steps = 0
-    seen: set[int] = set()
+    t_compute = 0.0
+    steps = 0
+    compile0 = compile_progress.compile_seconds()
     try:
         for units in plan.calls(todo):  # chunks of one Setup group, possibly of several cells
             g = int(plan.group_of_cell[units[0][0]])
             t1 = time.perf_counter()
             results = evaluate_units(plan, units)
-            dt_call = time.perf_counter() - t1
-            t_compute += dt_call
-            if g in seen:  # the first call of a program includes its compile
-                t_warm += dt_call
-                warm_steps += sum(len(plan.block(b)) for _, b in units) * plan.setups[g].n_steps
-            seen.add(g)
+            t_compute += time.perf_counter() - t1
+            steps += sum(len(plan.block(b)) for _, b in units) * plan.setups[g].n_steps
             for (cell, block), values in zip(units, results):
                 t1 = time.perf_counter()
                 digests = _write_chunk(group, plan, cell, block, values)
@@ -1269,13 +1265,16 @@ def _run_locked(spec, store, chunk, memory_mb, cells, fail_after_chunks, progres
     finally:
         bar.close()
     wall = time.perf_counter() - t0
+    t_compile = compile_progress.compile_seconds() - compile0
+    t_run = t_compute - t_compile
     computed = total - skipped
     return {"store": str(store), "chunks_written": n_written, "chunks_skipped": len(mine) - len(todo),
             "instances_computed": computed, "wall_s": wall,
             "instances_per_s": computed / wall if wall > 0 else float("nan"),
             "chunk": plan.chunk, "n_devices": plan.n_devices, "programs": len(plan.setups),
             "batch": plan.call_batch, "calls": len(plan.calls(todo)), "compute_s": t_compute,
-            "instance_steps_per_s": warm_steps / t_warm if t_warm > 0 else float("nan"),
+            "compile_s": t_compile,
+            "instance_steps_per_s": steps / t_run if steps and t_run > 0 else float("nan"),
             "verify_s": t_verify, "write_s": t_io}
 
 
@@ -1573,8 +1572,8 @@ def main(args) -> int:
     print(f"wrote {info['chunks_written']} chunk(s), skipped {info['chunks_skipped']} done; "
           f"{info['instances_computed']} instances in {info['wall_s']:.1f} s "
           f"({info['instances_per_s']:.1f} instances/s incl. compile, "
-          f"{info['instance_steps_per_s']:.3g} instance-steps/s in the calls after the first of "
-          f"each program; chunk {info['chunk']}, {info['calls']} call(s) of {info['batch']} per "
+          f"{info['instance_steps_per_s']:.3g} instance-steps/s with the "
+          f"{info['compile_s']:.1f} s of compile excluded; chunk {info['chunk']}, {info['calls']} call(s) of {info['batch']} per "
           f"device, "
           f"{info['n_devices']} device(s), {info['programs']} program(s))", file=sys.stderr)
     return 0
