@@ -1,0 +1,57 @@
+"""The fingerprint of a store: what determines its bits besides the spec (resolved configs,
+sources, versions, device, dynamics path, chunk and program sizes, XLA flags)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from typing import Any, Mapping
+
+from .plan import Plan
+
+
+# Fields of the fingerprint that determine a store's bits; a resume under other values would
+# mix differently computed chunks. The rest of the fingerprint is recorded for provenance.
+FINGERPRINT_KEYS = ("spec", "config", "vacjax_source", "jax", "jaxlib", "mujoco",
+                    "mujoco-mjx", "device", "x64", "dynamics", "chunk", "width", "lanes",
+                    "xla_flags")
+
+
+def fingerprint(plan: Plan) -> dict:
+    """What determines the bits of a store besides the spec: the resolved config of every cell
+    (so a changed default shows), the package sources, the JAX / MuJoCo versions, the device
+    kind, float width, the dynamics path of each model, the chunk and program sizes and the
+    XLA flags."""
+    import jax
+
+    from vacjax import provenance
+    from vacjax.plant import dynamics as plant_lib
+
+    v = provenance.versions()
+    dev = jax.local_devices()[0]
+    configs = json.dumps([c.raw for c in plan.configs], sort_keys=True, default=str)
+    paths = sorted({f"{s.model}:{'mjx' if plant_lib.load_plant(s.model).chain is None else 'chain'}"
+                    for s in plan.setups})
+    return {
+        "spec": plan.spec.spec_hash(),
+        "config": hashlib.sha256(configs.encode()).hexdigest()[:16],
+        "vacjax": v.get("vacjax", ""),
+        "vacjax_source": provenance.source_digest(),
+        "commit": provenance.commit(),
+        "jax": v.get("jax", ""), "jaxlib": v.get("jaxlib", ""),
+        "mujoco": v.get("mujoco", ""), "mujoco-mjx": v.get("mujoco-mjx", ""),
+        "device": f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)}",
+        "x64": bool(jax.config.jax_enable_x64),
+        "dynamics": paths,
+        "chunk": plan.chunk,
+        "width": plan.width,
+        "lanes": plan.lanes,
+        "call_batch": plan.call_batch,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
+
+
+def fingerprint_id(fp: Mapping[str, Any]) -> str:
+    text = json.dumps({k: fp.get(k) for k in FINGERPRINT_KEYS}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -1,0 +1,76 @@
+"""Working memory: the bytes one instance needs inside the compiled step (from the shapes of its
+scan carry), the budget this machine's device offers, and the check that a batch fits."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vacjax.setup.config import ConfigError
+
+
+DEFAULT_MEMORY_MB = 1024
+
+
+# Working memory of one instance inside the compiled step, as a multiple of its scan carry
+# (the step's temporaries: two models' mass matrices, Jacobians, task dynamics, filters).
+WORKSPACE_FACTOR = 24
+
+
+def carry_bytes(setup, cfg) -> int:
+    """Bytes of one instance's scan carry (state and metrics), from shapes alone."""
+    import jax
+
+    from vacjax.setup import assemble
+    from vacjax.sim import rollout
+
+    params = assemble.params_from_config(cfg)
+    inst = assemble.instance_from_config(cfg)
+    plant = rollout.plant_for(setup)
+    st = jax.eval_shape(
+        lambda p, i: (rollout.init_state(setup, plant, p, i), rollout.init_metrics(plant, setup)),
+        params, inst,
+    )
+    return int(sum(np.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(st)))
+
+
+def bytes_per_instance(setup, cfg) -> int:
+    return WORKSPACE_FACTOR * carry_bytes(setup, cfg) + 4096  # + inputs and outputs
+
+
+def available_memory_mb(fraction: float = 0.25) -> float:
+    """A working-memory budget from what this machine has: ``fraction`` of the first local
+    device's free memory (GPU: the allocator's limit minus what is in use; CPU: the kernel's
+    MemAvailable). Falls back to DEFAULT_MEMORY_MB when neither can be read."""
+    import jax
+
+    dev = jax.local_devices()[0]
+    try:
+        stats = dev.memory_stats() or {}
+    except Exception:  # noqa: BLE001 - backends without memory stats
+        stats = {}
+    if stats.get("bytes_limit"):
+        free = stats["bytes_limit"] - stats.get("bytes_in_use", 0)
+        return max(fraction * free / 2**20, 64.0)
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return max(fraction * int(line.split()[1]) / 1024, 64.0)
+    except OSError:
+        pass
+    return float(DEFAULT_MEMORY_MB)
+
+
+def check_batch_memory(key: str, batch: int, cfg, factor: float = 1.0) -> float:
+    """Raise a ConfigError when ``batch`` instances of ``cfg`` cannot fit this machine: the
+    estimate is ``factor`` × the sweep's working memory per instance (a lower bound for
+    gradient runs, which also keep checkpointed segments). Returns the estimate in MB."""
+    from vacjax.setup import assemble
+
+    setup = assemble.setup_from_config(cfg, record_every=0)
+    need = factor * bytes_per_instance(setup, cfg) * batch / 2**20
+    have = available_memory_mb(fraction=1.0)
+    if need > have:
+        raise ConfigError(f"{key} = {batch}: needs ≈ {need:.0f} MB of working memory, more than "
+                          f"the ≈ {have:.0f} MB available on this device; use fewer instances")
+    return need

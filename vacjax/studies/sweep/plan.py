@@ -1,0 +1,180 @@
+"""The plan of a sweep: cells → compiled Setup groups → chunks, the fixed-width program lanes
+that keep an instance's bits independent of the chunk size, and how many chunks one call runs."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+import numpy as np
+
+from .layout import Layout
+from .memory import available_memory_mb, bytes_per_instance
+from .spec import Spec, SweepError, cell_configs
+
+
+MAX_AUTO_CHUNK = 2048
+# On XLA:CPU the float rounding of an instance depends on the width of the vmapped program and
+# on the instance's lane in it (the same 16 draws shifted by one lane change 15/15 values at
+# ~1e-6 relative), so the program is a fixed-width vmap of PROGRAM_WIDTH lanes, mapped
+# (lax.map) over as many sub-batches as a chunk needs, and instance i always runs in lane
+# i mod PROGRAM_WIDTH: its bits depend on (seed, cell, i) and the width, never on the chunk
+# size (a lax.map over n sub-batches reproduces the plain width-W program on each, measured).
+# Other backends run one sub-batch of the whole chunk (lane = position in the chunk).
+PROGRAM_WIDTH = {"cpu": 16}
+MIN_PROGRAM_BATCH = 2
+# Instances per device and call when --batch is not given: on a CPU the cost per instance-step
+# stops falling at ~256 and is flat to 16 384 (README, CPU scale); a GPU is launch-bound below
+# ~16 384 and fills from 65 536 (README, H100 scale). The memory budget caps both.
+AUTO_BATCH = {"cpu": 1024, "gpu": 65536}
+
+
+@dataclasses.dataclass
+class Plan:
+    spec: Spec
+    configs: list
+    setups: list  # one Setup per group
+    group_of_cell: np.ndarray  # (n_cells,) group index
+    chunk: int  # instances per chunk: the unit of storage, checksums and completion markers
+    n_devices: int
+    units: int = 1  # chunks per device and call: a call spans cells of one Setup group
+
+    @property
+    def call_batch(self) -> int:
+        """Instances per device and call (``units`` padded chunks, possibly of several cells)."""
+        return self.units * self.program_batch
+
+    @property
+    def chunks_per_cell(self) -> int:
+        return math.ceil(self.spec.instances / self.chunk)
+
+    @property
+    def width(self) -> int:
+        """Lane period of a chunk's slot: PROGRAM_WIDTH on its backend (instance i in lane
+        i mod width), else the chunk itself."""
+        import jax
+
+        return PROGRAM_WIDTH.get(jax.default_backend()) or max(self.chunk, MIN_PROGRAM_BATCH)
+
+    @property
+    def lanes(self) -> int:
+        """Lanes of the compiled vmap: the fixed PROGRAM_WIDTH where the backend has one (the
+        call is mapped over sub-batches of it, so bits never depend on the call), else the
+        whole call (a GPU wants every instance of the call in one launch)."""
+        import jax
+
+        return PROGRAM_WIDTH.get(jax.default_backend()) or self.call_batch
+
+    @property
+    def sub_batches(self) -> int:
+        """Sub-batches of ``width`` lanes per chunk slot: enough for a chunk that starts at any
+        lane."""
+        w = self.width
+        return math.ceil(self.chunk / w) + (1 if self.chunk % w else 0)
+
+    @property
+    def program_batch(self) -> int:
+        """Rows of one chunk's slot in a call."""
+        return self.width * self.sub_batches
+
+    @property
+    def layout(self) -> "Layout":
+        return Layout(tuple(self.spec.metrics), self.spec.shape, self.spec.instances, self.chunk)
+
+    def jobs(self) -> list[tuple[int, int]]:
+        """(cell, block) of every chunk, grouped by Setup so each program compiles once."""
+        order = sorted(range(self.spec.n_cells), key=lambda c: (self.group_of_cell[c], c))
+        return [(c, j) for c in order for j in range(self.chunks_per_cell)]
+
+    def calls(self, todo: Sequence[tuple[int, int]]) -> list[list[tuple[int, int]]]:
+        """``todo`` chunks packed into calls of up to ``n_devices × units`` chunks of one Setup
+        group (consecutive in ``todo``, so in cell order within a group)."""
+        out: list[list[tuple[int, int]]] = []
+        per = self.n_devices * self.units
+        for job in todo:
+            g = self.group_of_cell[job[0]]
+            if out and len(out[-1]) < per and self.group_of_cell[out[-1][0][0]] == g:
+                out[-1].append(job)
+            else:
+                out.append([job])
+        return out
+
+    def block(self, j: int) -> np.ndarray:
+        return np.arange(j * self.chunk, min((j + 1) * self.chunk, self.spec.instances))
+
+
+def make_plan(spec: Spec, chunk: int | None = None, memory_mb: float | None = None,
+              n_devices: int | None = None, batch: int | None = None) -> Plan:
+    """Cells → Setup groups → chunks, and how many chunks one device runs per call.
+
+    ``chunk`` (instances per stored chunk; 0/None: sized from memory, at most ``instances``)
+    fixes the storage and the unit of resume. ``batch`` (instances per device and call;
+    None: from the device kind — :data:`AUTO_BATCH` — and the memory budget) packs that many
+    chunks' worth of instances, of any cells that share a compiled program, into one call, so
+    a GPU runs ≥ 65 536 instances per launch even when each cell has only a few hundred."""
+    import jax
+
+    from vacjax.setup import assemble
+    from vacjax.setup import randomize
+
+    configs = cell_configs(spec)
+    groups: dict = {}
+    setups, group_of_cell = [], np.zeros(spec.n_cells, int)
+    for cell, cfg in enumerate(configs):
+        s = assemble.setup_from_config(cfg, record_every=0)
+        s = dataclasses.replace(s, fidelity=randomize.fidelity_setup(cfg, spec.random))
+        noisy = randomize.is_noisy(cfg, spec.random)
+        key = dataclasses.replace(s, noisy=False)
+        if key not in groups:
+            groups[key] = len(setups)
+            setups.append(s)
+        g = groups[key]
+        group_of_cell[cell] = g
+        if noisy:  # std-0 noise adds exactly zero: one noisy program serves the group
+            setups[g] = dataclasses.replace(setups[g], noisy=True)
+    n_dev = n_devices or jax.local_device_count()
+    if chunk is not None and (isinstance(chunk, bool) or chunk < 0):
+        raise SweepError(f"--chunk {chunk}: expected a positive number of instances per chunk "
+                         f"(0 or omitted: sized from the memory budget)")
+    if memory_mb is not None and not (math.isfinite(memory_mb) and memory_mb > 0):
+        raise SweepError(f"--memory-budget {memory_mb}: expected a positive number of MB")
+    c = chunk or spec.chunk
+    if c:
+        need = bytes_per_instance(setups[0], configs[0]) * (c + 2 * 16) / 2**20
+        have = available_memory_mb(fraction=1.0)
+        if need > have:
+            raise SweepError(
+                f"chunk {c}: needs ≈ {need:.0f} MB of working memory per device, more than the "
+                f"≈ {have:.0f} MB available; choose a smaller --chunk (or 0: sized from memory)")
+    if not c:
+        memory_mb = available_memory_mb() if memory_mb is None else memory_mb
+        bpi = max(bytes_per_instance(setups[0], configs[0]), 1)
+        c = int(memory_mb * 2**20 // bpi)
+        # CPU throughput is flat beyond ~2k instances (bench --scale); a GPU wants 64k+
+        cap = MAX_AUTO_CHUNK if jax.default_backend() == "cpu" else 1 << 18
+        c = max(MIN_PROGRAM_BATCH, min(c, cap, spec.instances))
+    plan = Plan(spec, configs, setups, group_of_cell, c, n_dev)
+    if batch is not None and (isinstance(batch, bool) or batch < 1):
+        raise SweepError(f"--batch {batch}: expected a positive number of instances per device "
+                         f"and call (omit it: sized from the device and its memory)")
+    pb = plan.program_batch
+    if batch is None:
+        memory_mb = available_memory_mb() if memory_mb is None else memory_mb
+        bpi = max(bytes_per_instance(setups[0], configs[0]), 1)
+        target = min(AUTO_BATCH.get(jax.default_backend(), AUTO_BATCH["gpu"]),
+                     int(memory_mb * 2**20 // bpi))
+    else:
+        target = batch
+    # no more chunks per call than the largest group can fill on every device
+    group_chunks = max(int(np.sum(group_of_cell == g)) for g in range(len(setups)))
+    fill = math.ceil(group_chunks * plan.chunks_per_cell / n_dev)
+    plan.units = max(1, min(math.ceil(target / pb) if batch else target // pb, fill))
+    if batch is not None:
+        need = bytes_per_instance(setups[0], configs[0]) * plan.call_batch / 2**20
+        have = available_memory_mb(fraction=1.0)
+        if need > have:
+            raise SweepError(
+                f"--batch {batch}: needs ≈ {need:.0f} MB of working memory per device, more "
+                f"than the ≈ {have:.0f} MB available; choose a smaller --batch")
+    return plan
