@@ -14,6 +14,10 @@ DIST = {"true_mass_jitter": 0.1, "model_error": 1.5, "force": "perturb", "q0_jit
 ROUNDING = 4 * float(np.finfo(np.float32).eps)
 
 
+def _draw_programs():
+    return sum(1 for k in programs._CACHE if k[0] == "draw")
+
+
 def _eager(cfg, dist, keys):
     d = randomize.validate(dist, cfg)
     base = randomize.nominal(cfg)
@@ -39,14 +43,14 @@ def test_configs_differing_in_gains_share_one_draw_program_and_others_do_not():
     cfg = config.load("paper-fig8-leading")
     keys = randomize.cell_keys(0, 0, np.arange(4))
     randomize.draw_batch(cfg, DIST, keys)
-    n = len(programs._CACHE)
+    n = _draw_programs()
     stiffer = cfg.replace(**{"controller.K": 123.0, "admittance.M": 3.0})
     _assert_same(randomize.draw_batch(stiffer, DIST, keys), randomize.draw_batch(cfg, DIST, keys))
-    assert len(programs._CACHE) == n
+    assert _draw_programs() == n
     # the model-error exponent is an argument of the program, not a stale constant
     scaled = cfg.replace(**{"plant.mass_error_scale": 0.5})
     got = randomize.draw_batch(scaled, DIST, keys)
-    assert len(programs._CACHE) == n
+    assert _draw_programs() == n
     # to rounding: compiled, XLA rewrites pow(exp(a), s) as exp(a·s)
     np.testing.assert_allclose(got.model_scale, _eager(scaled, DIST, keys).model_scale,
                                rtol=ROUNDING)
@@ -55,8 +59,8 @@ def test_configs_differing_in_gains_share_one_draw_program_and_others_do_not():
     longer = cfg.replace(**{"sim.duration": 2 * cfg["sim.duration"]})
     dist = {"force": "random"}
     randomize.draw_batch(cfg, dist, keys)
-    n = len(programs._CACHE)
+    n = _draw_programs()
     # to rounding: the compiled knot times fuse differently from the per-op ones
     _assert_same(randomize.draw_batch(longer, dist, keys), _eager(longer, dist, keys),
                  rtol=ROUNDING)
-    assert len(programs._CACHE) == n + 1
+    assert _draw_programs() == n + 1

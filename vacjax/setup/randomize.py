@@ -360,6 +360,8 @@ def is_noisy(cfg: Config, dist: Mapping[str, Any]) -> bool:
 def draw_batch(cfg: Config, dist: Mapping[str, Any], keys: jax.Array) -> Instance:
     """A batch of instances, one per key (``keys``: a typed key array of shape (B,)). One
     compiled draw per (:class:`DrawContext`, distribution): a sweep's cells reuse it."""
+    from vacjax import compile_progress
+
     d = validate(dist, cfg)
     ctx = context(cfg)
     fn = programs.cached(
@@ -368,7 +370,10 @@ def draw_batch(cfg: Config, dist: Mapping[str, Any], keys: jax.Array) -> Instanc
                                  in_axes=(None, None, 0))),
     )
     # the exponent is traced: a sweep over it shares the program (and no pow → sqrt rewrite)
-    return fn(nominal(cfg), np.asarray(cfg["plant.mass_error_scale"], np.float32), keys)
+    args = (nominal(cfg), np.asarray(cfg["plant.mass_error_scale"], np.float32), keys)
+    fn = compile_progress.compile_program(fn, *args, what="instance draws", quiet=True,
+                                          key=("draw", ctx, repr(sorted(d.items()))))
+    return fn(*args)
 
 
 def cell_keys(seed: int, cell: int, indices: np.ndarray) -> jax.Array:

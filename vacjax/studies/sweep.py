@@ -602,12 +602,12 @@ def _call_inputs(plan: Plan, units: Sequence[tuple[int, int]]):
     return prm, inst
 
 
-def evaluate_units(plan: Plan, units: Sequence[tuple[int, int]]) -> list[dict[str, np.ndarray]]:
-    """Metrics of up to ``n_devices × units`` chunks of one Setup group (any of its cells) in
-    one sharded call: one ``{name: (len(block),) array}`` per chunk."""
+def dispatch_units(plan: Plan, units: Sequence[tuple[int, int]]):
+    """Launch one call of up to ``n_devices × units`` chunks of one Setup group (any of its
+    cells) without waiting for it: JAX dispatches asynchronously, so the host can draw the
+    next call's instances while the device runs this one. :func:`collect_units` waits."""
     from vacjax.sim import rollout
 
-    spec = plan.spec
     assert 0 < len(units) <= plan.n_devices * plan.units
     setup = plan.setups[plan.group_of_cell[units[0][0]]]
     assert all(plan.setups[plan.group_of_cell[c]] == setup for c, _ in units)
@@ -619,14 +619,25 @@ def evaluate_units(plan: Plan, units: Sequence[tuple[int, int]]) -> list[dict[st
         fn, params, inst, key=("sweep", setup, plan.n_devices, rows, plan.lanes),
         what=f"closed loop for {compile_progress.describe_batch(rows, setup)}"
              + (f" on {plan.n_devices} devices" if plan.n_devices > 1 else ""))
-    metrics = fn(params, inst)
-    metrics = {m: np.asarray(metrics[m]) for m in spec.metrics}
+    return units, fn(params, inst)
+
+
+def collect_units(plan: Plan, launched) -> list[dict[str, np.ndarray]]:
+    """The metrics of a :func:`dispatch_units` call: one ``{name: (len(block),) array}`` per
+    chunk."""
+    units, metrics = launched
+    metrics = {m: np.asarray(metrics[m]) for m in plan.spec.metrics}
     per = plan.program_batch
     out = []
     for k, (_, block) in enumerate(units):
         pos = _slot(plan, block)[1]
         out.append({m: v[k * per + pos] for m, v in metrics.items()})
     return out
+
+
+def evaluate_units(plan: Plan, units: Sequence[tuple[int, int]]) -> list[dict[str, np.ndarray]]:
+    """Metrics of up to ``n_devices × units`` chunks of one Setup group in one sharded call."""
+    return collect_units(plan, dispatch_units(plan, units))
 
 
 def evaluate_blocks(plan: Plan, cell: int, blocks: Sequence[int]) -> list[dict[str, np.ndarray]]:
@@ -1246,11 +1257,18 @@ def _run_locked(spec, store, chunk, memory_mb, cells, fail_after_chunks, progres
     t_compute = 0.0
     steps = 0
     compile0 = compile_progress.compile_seconds()
+    calls = plan.calls(todo)
     try:
-        for units in plan.calls(todo):  # chunks of one Setup group, possibly of several cells
+        # call k + 1 is drawn and launched before call k's metrics are awaited and written
+        t1 = time.perf_counter()
+        launched = dispatch_units(plan, calls[0]) if calls else None
+        t_compute += time.perf_counter() - t1
+        for k, units in enumerate(calls):
             g = int(plan.group_of_cell[units[0][0]])
             t1 = time.perf_counter()
-            results = evaluate_units(plan, units)
+            following = dispatch_units(plan, calls[k + 1]) if k + 1 < len(calls) else None
+            results = collect_units(plan, launched)
+            launched = following
             t_compute += time.perf_counter() - t1
             steps += sum(len(plan.block(b)) for _, b in units) * plan.setups[g].n_steps
             for (cell, block), values in zip(units, results):
