@@ -22,8 +22,8 @@ from vacjax.setup import config as config_lib
 
 from .command import init_distributed, main, main_verify, register
 from .dry_run import COMPILE_HINT_S, RATE_HINT, calibrate, describe
-from .evaluate import (_call_inputs, _slot, evaluate_blocks, evaluate_cell, evaluate_chunk,
-                       evaluate_units)
+from .evaluate import (_call_inputs, _slot, collect_units, dispatch_units, evaluate_blocks,
+                       evaluate_cell, evaluate_chunk, evaluate_units)
 from .fingerprints import FINGERPRINT_KEYS, fingerprint, fingerprint_id
 from .layout import Layout
 from .markers import DONE_DIR, _write_marker, chunk_digest, done_chunks
@@ -46,8 +46,8 @@ __all__ = [
     "SweepError", "Verification", "WORKSPACE_FACTOR", "_call_inputs", "_open_attrs", "_slot",
     "_write_marker", "available_memory_mb", "axis_units", "bytes_per_instance", "calibrate",
     "carry_bytes", "cell_configs", "cell_index_tuple", "cell_overrides", "check_batch_memory",
-    "check_store", "chunk_digest", "config_lib", "create_store", "describe", "describe_husk",
-    "done_chunks", "evaluate_blocks", "evaluate_cell", "evaluate_chunk", "evaluate_units",
+    "check_store", "chunk_digest", "collect_units", "config_lib", "create_store", "describe",
+    "describe_husk", "dispatch_units", "done_chunks", "evaluate_blocks", "evaluate_cell", "evaluate_chunk", "evaluate_units",
     "fingerprint", "fingerprint_id", "init_distributed", "load_spec", "main", "main_verify",
     "make_plan", "open_store", "parse_spec", "register", "repair_layout", "run_sweep",
     "spec_of_store", "store_bytes", "verify_store",

@@ -13,7 +13,7 @@ import numpy as np
 
 from vacjax import compile_progress
 
-from .evaluate import evaluate_units
+from .evaluate import collect_units, dispatch_units
 from .fingerprints import fingerprint, fingerprint_id
 from .markers import DONE_DIR, _marker, _write_marker, chunk_digest, done_chunks
 from .metadata import _open_attrs, _open_group
@@ -148,11 +148,18 @@ def _run_locked(spec, store, chunk, memory_mb, cells, fail_after_chunks, progres
     t_compute = 0.0
     steps = 0
     compile0 = compile_progress.compile_seconds()
+    calls = plan.calls(todo)
     try:
-        for units in plan.calls(todo):  # chunks of one Setup group, possibly of several cells
+        # call k + 1 is drawn and launched before call k's metrics are awaited and written
+        t1 = time.perf_counter()
+        launched = dispatch_units(plan, calls[0]) if calls else None
+        t_compute += time.perf_counter() - t1
+        for k, units in enumerate(calls):
             g = int(plan.group_of_cell[units[0][0]])
             t1 = time.perf_counter()
-            results = evaluate_units(plan, units)
+            following = dispatch_units(plan, calls[k + 1]) if k + 1 < len(calls) else None
+            results = collect_units(plan, launched)
+            launched = following
             t_compute += time.perf_counter() - t1
             steps += sum(len(plan.block(b)) for _, b in units) * plan.setups[g].n_steps
             for (cell, block), values in zip(units, results):
