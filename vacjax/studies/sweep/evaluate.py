@@ -1,5 +1,6 @@
 """Evaluation: the inputs of one call (a slot of lanes per chunk, each row with its cell's
-Params), the sharded metrics-only run of the closed loop, and the metrics of chunks and cells."""
+Params), the sharded metrics-only run of the closed loop (launched without waiting, its metrics
+collected later), and the metrics of chunks and cells."""
 
 from __future__ import annotations
 

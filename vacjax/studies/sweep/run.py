@@ -1,5 +1,6 @@
 """Running a sweep into its store: under the store's lock, resumed from the verified chunks,
-each call's chunks written with their markers, this process's share under jax.distributed."""
+the next call launched while the current one's chunks are written with their markers, this
+process's share under jax.distributed."""
 
 from __future__ import annotations
 
