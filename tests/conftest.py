@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 
+import jax
 import numpy as np
 import pytest
 
@@ -13,6 +14,13 @@ from vacjax import provenance
 from vacjax.setup import assemble
 from vacjax.setup import config
 from vacjax.sim import rollout
+
+# The tests use the context manager jax.enable_x64 (jax >= 0.8); jax 0.7, the declared floor,
+# has it as jax.experimental.enable_x64 (removed in 0.9).
+if not hasattr(jax, "enable_x64"):
+    from jax.experimental import enable_x64 as _enable_x64
+
+    jax.enable_x64 = _enable_x64
 
 if os.environ.get("VACJAX_TEST_CACHE", "1") != "0":
     provenance.enable_compilation_cache()
