@@ -362,3 +362,15 @@ def test_seed_3_and_2_32_plus_3_draw_differently():
     a = randomize.draw_batch(cfg, dist, randomize.cell_keys(3, 0, np.arange(4)))
     b = randomize.draw_batch(cfg, dist, randomize.cell_keys(2**32 + 3, 0, np.arange(4)))
     assert not np.array_equal(np.asarray(a.true_scale), np.asarray(b.true_scale))
+
+
+def test_output_file_may_be_overwritten_and_a_file_parent_is_refused(tmp_path):
+    from vacjax import outputs
+
+    png = tmp_path / "fig.png"
+    png.write_bytes(b"old")
+    assert outputs.check_file(png, (".png",)) == png  # re-running a figure overwrites it
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(outputs.OutputError, match="is a file, not a directory"):
+        outputs.check_file(tmp_path / "afile" / "fig.png", (".png",))
+    assert outputs.check_dir(tmp_path) == tmp_path

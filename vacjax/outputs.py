@@ -45,7 +45,8 @@ def _writable_ancestor(path: pathlib.Path) -> pathlib.Path:
 
 
 def _check_parent(path: pathlib.Path, key: str) -> None:
-    anc = _writable_ancestor(path.parent if not path.exists() else path)
+    # an existing directory is itself the place written to; a file (new or old) its parent
+    anc = _writable_ancestor(path if path.is_dir() else path.parent)
     if not anc.is_dir():
         raise OutputError(f"{key} {str(path)!r}: {str(anc)!r} is a file, not a directory; "
                           f"expected a path under a directory")
