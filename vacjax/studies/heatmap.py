@@ -269,6 +269,9 @@ def check_cmap(cmap: str) -> None:
         raise HeatmapError(f"--cmap {cmap!r}: not a matplotlib colour map{hint}")
 
 
+PAGE_WIDTH = 7.2  # in: a two-column page
+
+
 def heatmap(store: str, x: str, y: str, metric: str, out: str, stat: str = "mean",
             facet: str | None = None, sel: Sequence[str] = (), pool: bool = False,
             annotate: bool = False, log: bool = False, title: str | None = None,
@@ -307,10 +310,19 @@ def heatmap(store: str, x: str, y: str, metric: str, out: str, stat: str = "mean
     finite = z[np.isfinite(z)]
     norm = colour_norm(finite, scale)
     ny, nx = z.shape[1], z.shape[2]
-    w = min(2.2 + 0.45 * nx, 7.0 / max(n_f, 1) + 0.5)
+    # facets wrap into rows so that every cell keeps room for its annotation at print size
+    two_lines = annotate and np.any(n_div > 0)  # "value / k/n div" needs a wider cell
+    cell_w = 0.75 if two_lines else 0.3  # in
+    w = 0.6 + cell_w * nx
+    ncols = max(1, min(n_f, int((PAGE_WIDTH - 1.0) // w)))
+    nrows = math.ceil(n_f / ncols)
+    cell_h = 0.42 if two_lines else 0.35
     with figures.style():
-        fig, axes = plt.subplots(1, n_f, figsize=(min(w * n_f + 1.2, 7.2), 1.6 + 0.35 * ny + 0.9),
-                                 squeeze=False, constrained_layout=True)
+        fig, axes = plt.subplots(nrows, ncols, squeeze=False, constrained_layout=True,
+                                 figsize=(min(w * ncols + 1.2, PAGE_WIDTH),
+                                          nrows * (0.9 + cell_h * ny) + 1.3))
+        for ax in axes.flat[n_f:]:
+            ax.set_visible(False)
         return _draw(plt, figures, fig, axes, ds, x, y, facet, z, n_div, n_done, norm, annotate,
                      zlab, chosen, pool, title, store, stat, metric, cmap, out_path,
                      Patch, Rectangle)
@@ -321,22 +333,23 @@ def _draw(plt, figures, fig, axes, ds, x, y, facet, z, n_div, n_done, norm, anno
     n_f, ny, nx = z.shape
     cm = plt.get_cmap(cmap).with_extremes(bad="0.85")
     im = None
+    ncols = axes.shape[1]
     for f in range(n_f):
-        ax = axes[0, f]
+        ax = axes.flat[f]
         data = np.ma.masked_invalid(drawn_values(z[f], norm.vmin, norm.vmax))
         im = ax.imshow(data, origin="lower", aspect="auto", cmap=cm, norm=norm,
                        interpolation="nearest")
         ax.set_xticks(range(nx), _ticks(ds, x), rotation=30 if nx > 4 else 0)
         ax.set_yticks(range(ny), _ticks(ds, y))
         ax.set_xlabel(_label(ds, x))
-        if f == 0:
+        if f % ncols == 0:
             ax.set_ylabel(_label(ds, y))
         if facet:
             flab = _axis_label(ds, facet)
             fval = _ticks(ds, facet)[f]
             unit = flab.shown_units if flab.shown_units not in ("", "1") else ""
             ax.set_title(figures.wrap(f"{flab.text} = {fval} {unit}".strip(),
-                                      fig.get_figwidth() / n_f, 9), fontsize=9)
+                                      fig.get_figwidth() / ncols, 9), fontsize=9)
         for j in range(ny):
             for i in range(nx):
                 if n_div[f, j, i] > 0 or np.isinf(z[f, j, i]):
@@ -350,7 +363,7 @@ def _draw(plt, figures, fig, axes, ds, x, y, facet, z, n_div, n_done, norm, anno
                     dark = np.isfinite(val) and norm(val) < 0.5
                     ax.text(i, j, txt, ha="center", va="center", fontsize=figures.MIN_FONT,
                             color="white" if dark else "black")
-    cb = fig.colorbar(im, ax=axes[0, :].tolist(), shrink=0.9)
+    cb = fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.9)
     cb.set_label(figures.wrap(zlab.axis, 2.5, figures.MIN_FONT))
     if np.any(n_div > 0) or np.any(np.isinf(z)):
         fig.legend(handles=[Patch(fill=False, hatch="////", edgecolor="red",
