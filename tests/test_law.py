@@ -186,22 +186,25 @@ def test_paired_statistics_match_numpy():
     S = 200
     b = rng.lognormal(0, 0.3, S)
     a = b + rng.normal(0.05, 0.1, S)
-    div_a = rng.random(S) < 0.1
-    div_b = rng.random(S) < 0.05
-    a[div_a] = 1e6  # a diverged instance's metric must not enter the difference
-    a[:3] = np.nan  # unfinished
+    div_a = (rng.random(S) < 0.1).astype(float)
+    div_b = (rng.random(S) < 0.05).astype(float)
+    a[div_a > 0] = np.nan  # a diverged instance scores NaN, as the simulator writes it
+    a[:3] = np.nan  # unfinished: no flag either
+    div_a[:3] = np.nan
     s = compare.paired(a, b, div_a, div_b, n_resamples=4000, seed=0)
-    good = np.isfinite(a) & ~div_a & ~div_b
+    done = np.isfinite(div_a)
+    good = done & (div_a == 0) & (div_b == 0)
     d = (a - b)[good]
-    assert s["n"] == good.sum()
+    assert s["n"] == good.sum() and s["n_done"] == done.sum()
     np.testing.assert_allclose(s["mean"], d.mean(), rtol=1e-12)
     boot = d[rng.integers(0, d.size, (4000, d.size))].mean(1)
     lo, hi = np.percentile(boot, [2.5, 97.5])
     se = d.std(ddof=1) / np.sqrt(d.size)
     assert abs(s["lo"] - lo) < 0.25 * se and abs(s["hi"] - hi) < 0.25 * se
-    done = np.isfinite(a)
-    np.testing.assert_allclose(s["div_a"], div_a[done].mean())
-    np.testing.assert_allclose(s["div_b"], div_b[done].mean())
+    # the diverged fractions count the diverged instances (NaN metrics) as finished
+    np.testing.assert_allclose(s["div_a"], (div_a[done] > 0).mean())
+    np.testing.assert_allclose(s["div_b"], (div_b[done] > 0).mean())
+    assert s["div_a"] > 0.05
     assert s["div_lo"] <= s["div_a"] - s["div_b"] <= s["div_hi"]
 
 

@@ -77,22 +77,27 @@ def load(path: str, instances: int | None = None, overrides: Sequence[str] = ())
 def paired(a: np.ndarray, b: np.ndarray, div_a: np.ndarray, div_b: np.ndarray,
            n_resamples: int = 9999, seed: int = 0) -> dict[str, float]:
     """Paired comparison of one cell: a, b (S,) a metric under two laws on the same instances;
-    div_a, div_b (S,) bool diverged flags (NaN metrics mark unfinished instances).
+    div_a, div_b (S,) diverged flags, 0/1 (or bool) for a finished instance and NaN for one not
+    yet computed (a diverged instance's metrics are NaN: its flag, not its metric, says it
+    finished).
 
     Returns the number of pairs used (both finished and neither diverged), the mean of
     d = a − b over them and its 95 % bootstrap CI (BCa), and both diverged fractions over the
     finished pairs with the bootstrap CI of their paired difference."""
 
-    done = np.isfinite(a) & np.isfinite(b)
-    good = done & ~div_a & ~div_b
+    fa, fb = np.asarray(div_a, float), np.asarray(div_b, float)
+    done = np.isfinite(fa) & np.isfinite(fb)
+    da, db = done & (fa > 0.5), done & (fb > 0.5)
+    good = done & ~da & ~db & np.isfinite(a) & np.isfinite(b)
     d = (a - b)[good]
     out: dict[str, float] = {"n": int(good.sum()), "n_done": int(done.sum())}
     out["mean"] = float(d.mean()) if d.size else float("nan")
     out["lo"], out["hi"] = _ci(d, n_resamples, seed)
-    dd = (div_a.astype(float) - div_b.astype(float))[done]
-    out["div_a"] = float(div_a[done].mean()) if done.any() else float("nan")
-    out["div_b"] = float(div_b[done].mean()) if done.any() else float("nan")
+    dd = (da.astype(float) - db.astype(float))[done]
+    out["div_a"] = float(da[done].mean()) if done.any() else float("nan")
+    out["div_b"] = float(db[done].mean()) if done.any() else float("nan")
     out["div_lo"], out["div_hi"] = _ci(dd, n_resamples, seed)
+    out["good"] = good
     return out
 
 
@@ -109,7 +114,8 @@ def _ci(d: np.ndarray, n_resamples: int, seed: int) -> tuple[float, float]:
 
 
 def cell_arrays(store: pathlib.Path, metric: str):
-    """(values (cells, S), diverged (cells, S), coordinate rows) of a store, grid in C order."""
+    """(values (cells, S), diverged flags (cells, S; NaN: not computed), coordinate rows) of
+    a store, grid in C order."""
     ds = sweep_lib.open_store(store)
     dims = [d for d in ds["diverged"].dims if d != "instance"]
     v = ds[metric].transpose(*dims, "instance").values.astype(float)
@@ -117,7 +123,7 @@ def cell_arrays(store: pathlib.Path, metric: str):
     coords = [np.asarray(ds[d].values) for d in dims]
     rows = [tuple(str(c[i]) for c, i in zip(coords, idx))
             for idx in np.ndindex(*[len(c) for c in coords])]
-    dv = np.nan_to_num(dv.astype(float), nan=0.0) > 0.5
+    dv = dv.astype(float)  # 0/1, NaN where not yet computed
     return v.reshape(-1, v.shape[-1]), dv.reshape(-1, dv.shape[-1]), rows, dims
 
 
@@ -142,7 +148,7 @@ def report(out: pathlib.Path, base: str, labels: Sequence[str], metrics: Sequenc
             a, adv, _, _ = cell_arrays(out / f"{law}.zarr", metric)
             for c, row in enumerate(rows):
                 s = paired(a[c], b[c], adv[c], bdv[c], n_resamples, seed=c)
-                good = np.isfinite(a[c]) & np.isfinite(b[c]) & ~adv[c] & ~bdv[c]
+                good = s["good"]
                 sig = s["lo"] > 0 or s["hi"] < 0
                 delta = f"{s['mean']:.3g} [{s['lo']:.3g}, {s['hi']:.3g}]"
                 ddiv = f"{s['div_a'] - s['div_b']:+.3f} [{s['div_lo']:+.3f}, {s['div_hi']:+.3f}]"

@@ -3,18 +3,18 @@ a figure gallery laid out like the paper's, and its 14 claims tested with bootst
 intervals (REPORT.md, verdicts.json, metrics.npz). What it runs and writes is in docs/paper.md.
 
 Files: ``run`` (running the scenarios), ``claims`` (statistics and the claims C1–C14),
-``gallery`` (the figures), ``report`` (REPORT.md of one reading), ``readings`` (the idealised and
-experiment-like readings and the ablation), ``command`` (the ``vacjax paper`` command).
+``gallery`` (the figures), ``readings`` (the idealised and experiment-like readings, the
+ablation and REPORT.md), ``command`` (the ``vacjax paper`` command).
 """
 
 from __future__ import annotations
 
 from . import readings
+from .readings import SUMMARY_METRICS, write_report
 from .claims import (BOOTSTRAP, OVERSHOOT, POS_TRACKS, TRACKS, Claim, Test, bootstrap_ci,
                      build_claims)
 from .command import main, register
 from .gallery import FIG17, FIG_TITLES, PANEL_LETTERS, plot_fig17
-from .report import SUMMARY_METRICS, write_report
 from .run import QUICK_DURATION, QUICK_INSTANCES, Result, draw_instances, load_configs, run_all
 
 __all__ = [

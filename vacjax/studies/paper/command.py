@@ -18,7 +18,7 @@ from vacjax.sim.metrics import UNITS
 from . import readings
 from .claims import OVERSHOOT, POS_TRACKS, TRACKS, bootstrap_ci, build_claims
 from .gallery import FIG17, FIG_TITLES, _plot_columns, plot_fig17
-from .report import SUMMARY_METRICS
+from .readings import SUMMARY_METRICS
 from .run import QUICK_INSTANCES, load_configs, run_all
 
 

@@ -120,6 +120,8 @@ def md_cell(text: str) -> str:
 
 
 def _fmt(x) -> str:
+    if x is not None and math.isinf(x):
+        return "inf" if x > 0 else "-inf"
     if x is None or not math.isfinite(x):
         return "nan"
     return f"{x:.3g}" if abs(x) >= 1e-3 or x == 0 else f"{x:.2e}"
@@ -128,6 +130,26 @@ def _fmt(x) -> str:
 def _tests(rows) -> str:
     return "<br>".join(md_cell(f"{r['label']}: {_fmt(r['mean'])} [{_fmt(r['lo'])}, "
                                f"{_fmt(r['hi'])}] {r['unit']} — {r['status']}") for r in rows)
+
+
+SUMMARY_METRICS = ("vel_rmse", "vel_p95_abs", "pos_rmse", "ref_pos_rmse", "chatter_tv",
+                   "chatter_hf", "overspeed_max", "passivity_violations", "diverged")
+
+
+def _median(x) -> float:
+    """Median over instances with a diverged instance (NaN) as the worst value (+inf), so a
+    scenario whose instances mostly fail never shows a good median."""
+    from vacjax.studies.heatmap import quantile
+
+    x = np.asarray(x, float)
+    return float(quantile(np.where(np.isnan(x), np.inf, x), 0.5))
+
+
+def _failed(x) -> str:
+    """' (k/n diverged: CI over the finished)' where some instances scored NaN."""
+    x = np.asarray(x, float)
+    k = int(np.sum(~np.isfinite(x)))
+    return f" ({k}/{x.size} diverged: CI over the finished)" if k else ""
 
 
 def write_report(out: pathlib.Path, results, claims, ablation, meta, summary_metrics, units,
@@ -200,21 +222,22 @@ def write_report(out: pathlib.Path, results, claims, ablation, meta, summary_met
     lines += ["", "## Fig. 17", "", "![Fig. 17](fig17.png)", ""]
     for rd in READINGS:
         for lab, s in fig17:
-            mean, lo, hi = bootstrap_ci(results[rd][s].metrics["vel_rmse"])
+            v = results[rd][s].metrics["vel_rmse"]
+            mean, lo, hi = bootstrap_ci(v)
             p = results[rd][s].metrics["vel_p95_abs"]
             lines.append(f"* {rd}, {lab.replace(chr(10), ' ')}: vel_rmse {_fmt(mean)} m/s "
-                         f"[{_fmt(lo)}, {_fmt(hi)}], median vel_p95_abs "
-                         f"{_fmt(float(np.nanmedian(p)))} m/s")
+                         f"[{_fmt(lo)}, {_fmt(hi)}]{_failed(v)}, median vel_p95_abs "
+                         f"{_fmt(_median(p))} m/s")
     for rd in READINGS:
-        lines += ["", f"## Every scenario, {rd} (median over instances; `diverged` as a "
+        lines += ["", f"## Every scenario, {rd} (median over instances, a diverged instance "
+                  "counted as the worst value: `inf` where most diverged; `diverged` as a "
                   "fraction)", "", "| scenario | " + " | ".join(summary_metrics) + " |",
                   "|---|" + "---|" * len(summary_metrics)]
         for name, res in results[rd].items():
             vals = []
             for k in summary_metrics:
                 x = res.metrics[k]
-                vals.append(_fmt(float(np.nanmean(x))) if k == "diverged" else
-                            _fmt(float(np.nanmedian(x))) if np.isfinite(x).any() else "nan")
+                vals.append(_fmt(float(np.nanmean(x))) if k == "diverged" else _fmt(_median(x)))
             lines.append(f"| {name} | " + " | ".join(vals) + " |")
     lines += ["", "Units: " + ", ".join(f"{k} {units[k]}" for k in summary_metrics), "",
               "## Gallery", "", "Experiment-like reading in this folder, idealised Figs. 9–18 "
