@@ -7,6 +7,7 @@ serves the linear-model tests: every case differs only in traced numbers."""
 from __future__ import annotations
 
 import dataclasses
+import types
 
 import jax
 import jax.numpy as jnp
@@ -227,6 +228,7 @@ def test_target_error_gradient_wrt_admittance_mass():
     ({"env.K": -5.0}, "env.K"),
     ({"sim.mode": "following"}, "sim.mode"),
     ({"force.scale": 2.0}, "force.scale"),
+    ({"sensor.accel": "exact"}, "sensor.accel"),
 ])
 def test_bad_input_names_the_key(over, needle):
     with pytest.raises(ConfigError) as e:
@@ -265,3 +267,73 @@ def test_minimum_jerk_and_ramp():
     np.testing.assert_allclose(K[:2], 3000.0)
     np.testing.assert_allclose(D[:2], 20.0 * np.sqrt(10.0), rtol=1e-6)
     np.testing.assert_allclose(human.impedance(arm, 0.5)[0][:2], 300.0)
+
+
+HELD_ATOL = 2e-3  # of the wrench's peak: the sample's inertial term uses last step's q̈ with
+#                   this step's Jacobian (an O(Δt) difference from the recorded ẍ; largest where
+#                   the Coulomb friction turns); a sample one step off would be ~5e-3 away
+
+
+@pytest.fixture(scope="module")
+def sensed_run():
+    """The human with the FT 300's sampling (100 Hz, held, 8 ms late), a 3-ms torque latency
+    and joint friction unknown to the controller: the sensor, actuator and friction stages
+    inside the coupled hand/plant step."""
+    return _run({"sensor.ft_rate_hz": 100.0, "sensor.ft_delay": 0.008, "actuator.delay": 0.003,
+                 "plant.friction_viscous": [0.5, 0.5, 0.5],
+                 "plant.friction_coulomb": [0.2, 0.2, 0.2]})
+
+
+def test_ft_samples_of_the_human_are_held_and_late(sensed_run):
+    cfg, m, traj = sensed_run
+    assert m["diverged"] == 0
+    f_meas, f_h, xdd = traj["f_meas"][:, 0], traj["f_h"][:, 0], traj["xdd"][:, 0]
+    k = np.arange(20, len(f_meas))
+    j = ((k - 8) // 10) * 10  # the sample each step reads
+    changes = np.flatnonzero(np.diff(f_meas[20:]) != 0) + 21
+    assert np.all((changes - 8) % 10 == 0), "the reading changes only when a new sample arrives"
+    # the sample of step j: spring and damper of step j, inertia of the step before it
+    sampled = f_h[j] + 2.0 * (xdd[j] - xdd[j - 1])
+    np.testing.assert_allclose(f_meas[k], sampled, atol=HELD_ATOL * np.max(np.abs(f_h)))
+
+
+def test_torque_latency_with_the_human(sensed_run):
+    _, _, traj = sensed_run
+    np.testing.assert_array_equal(traj["tau"][3:], traj["tau_cmd"][:-3])
+
+
+def test_coupled_solve_takes_the_friction_step():
+    """With the friction folded in (plant.friction.implicit_dynamics) the coupled hand/contact
+    solve is the friction step of the arm alone when there is no hand, and with a hand it solves
+    (H + Δt D) q̈ + b − τ_f(q̇) = τ + Jᵀ(f_passive − M_h ẍ + f_env) (float64 NumPy residual)."""
+    from vacjax.plant import dynamics as plant_lib
+    from vacjax.plant import friction
+
+    rng = np.random.default_rng(3)
+    nv, n, dt = 3, 3, 1e-3
+    A = rng.normal(size=(nv, nv))
+    dyn = plant_lib.JointDynamics(H=jnp.asarray(A @ A.T + nv * np.eye(nv)),
+                                  bias=jnp.asarray(rng.normal(size=nv)))
+    J, Jdq = jnp.asarray(rng.normal(size=(n, nv))), jnp.asarray(rng.normal(size=n))
+    tau, f_env, qvel = (jnp.asarray(rng.normal(size=s)) for s in (nv, n, nv))
+    fd = types.SimpleNamespace(friction_viscous=jnp.full(nv, 0.5),
+                               friction_coulomb=jnp.full(nv, 0.2), friction_velocity=0.01)
+    dyn_f = friction.implicit_dynamics(dyn, qvel, fd, dt)
+    qacc, _, _ = human.coupled_acceleration(dyn_f, J, Jdq, tau, None, f_env)
+    np.testing.assert_allclose(qacc, friction.forward_dynamics(dyn, tau + J.T @ f_env, qvel, fd,
+                                                               dt), rtol=1e-5)
+    hand = human.Hand(x_int=None, xdot_int=None, f_passive=jnp.asarray(rng.normal(size=n)),
+                      M=jnp.asarray([2.0, 1.5, 0.0]))
+    qacc, xdd, f_h = human.coupled_acceleration(dyn_f, J, Jdq, tau, hand, f_env)
+    H, b, Jn = np.asarray(dyn.H, float), np.asarray(dyn.bias, float), np.asarray(J, float)
+    v = np.asarray(qvel, float)
+    D = 0.5 + 0.2 / 0.01 * (1 - np.tanh(v / 0.01) ** 2)
+    tau_f = -(0.5 * v + 0.2 * np.tanh(v / 0.01))
+    q = np.asarray(qacc, float)
+    x2 = Jn @ q + np.asarray(Jdq, float)
+    rhs = (np.asarray(tau, float) + Jn.T @ (np.asarray(hand.f_passive, float)
+                                            - np.asarray(hand.M, float) * x2
+                                            + np.asarray(f_env, float)))
+    np.testing.assert_allclose((H + dt * np.diag(D)) @ q + b - tau_f, rhs, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(f_h, np.asarray(hand.f_passive) - np.asarray(hand.M) * x2,
+                               rtol=1e-4, atol=1e-5)

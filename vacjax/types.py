@@ -42,6 +42,7 @@ class Fidelity:
     accel_buffer: int = 0  # length of the accelerometer delay line (0: one step late, no line)
     accel_lag: bool = False  # the accelerometer's own first-order low-pass
     ft: bool = False  # F/T sample-and-hold and delay
+    ft_buffer: int = 0  # length of the F/T delay line of a state-dependent wrench (the human)
     actuator_buffer: int = 0  # length of the torque delay line (0: no delay line)
     actuator_lag: bool = False  # first-order torque lag
     friction: bool = False  # joint friction unknown to the controller

@@ -38,6 +38,13 @@ def effective_mass_matrix(H: jax.Array, qvel: jax.Array, fd, dt: float) -> jax.A
     return H + dt * jnp.diag(D)
 
 
+def implicit_dynamics(dyn, qvel: jax.Array, fd, dt: float):
+    """The joint dynamics with friction folded in: H + Δt D and C q̇ + G − τ_f(q̇), so that any
+    solve of H q̈ = τ − bias (the coupled hand/contact one included) takes the friction step."""
+    tau_f = friction_torque(qvel, fd.friction_viscous, fd.friction_coulomb, fd.friction_velocity)
+    return dyn._replace(H=effective_mass_matrix(dyn.H, qvel, fd, dt), bias=dyn.bias - tau_f)
+
+
 def forward_dynamics(dyn, tau: jax.Array, qvel: jax.Array, fd, dt: float) -> jax.Array:
     """q̈ (nv,) of (H + Δt D) q̈ = τ − (C q̇ + G) + τ_f(q̇), τ the total applied joint torque."""
     tau_f = friction_torque(qvel, fd.friction_viscous, fd.friction_coulomb, fd.friction_velocity)

@@ -84,7 +84,8 @@ def setup_from_config(cfg: Config, *, record_every: int | None = None) -> Setup:
 
 def fidelity_from_config(cfg: Config, *, accel_delay_max: int = 0, actuator_delay_max: float = 0.0,
                          accel_lag: bool = False, actuator_lag: bool = False,
-                         ft: bool = False, friction: bool = False) -> Fidelity:
+                         ft: bool = False, ft_delay_max: float = 0.0,
+                         friction: bool = False) -> Fidelity:
     """The static sensor/actuator/friction choices of a config. The keyword arguments widen
     them for per-instance draws (delay lines sized by the largest delay drawn; a stage switched
     on where some instance needs it)."""
@@ -92,11 +93,21 @@ def fidelity_from_config(cfg: Config, *, accel_delay_max: int = 0, actuator_dela
     delayed = cfg["sensor.accel"] == "delayed"
     acc_d = max(cfg["sensor.accel_delay"], accel_delay_max) if delayed else 1
     act_d = whole_steps("actuator.delay", max(cfg["actuator.delay"], actuator_delay_max), dt)
+    ft = ft or cfg["sensor.ft_rate_hz"] > 0 or cfg["sensor.ft_delay"] > 0
+    ft_buffer = 0
+    if ft and cfg["force.profile"] == "human":
+        # the human's wrench depends on the motion, so held samples are stored, not re-evaluated:
+        # the line spans the oldest sample read (the latency plus one sampling period)
+        rate = cfg["sensor.ft_rate_hz"]
+        period = int(round(1.0 / (rate * dt))) if rate > 0 else 1
+        ft_d = whole_steps("sensor.ft_delay", max(cfg["sensor.ft_delay"], ft_delay_max), dt)
+        ft_buffer = ft_d + period + 1
     return Fidelity(
         accel=cfg["sensor.accel"],
         accel_buffer=acc_d if acc_d > 1 else 0,
         accel_lag=accel_lag or cfg["sensor.accel_bandwidth_hz"] > 0,
-        ft=ft or cfg["sensor.ft_rate_hz"] > 0 or cfg["sensor.ft_delay"] > 0,
+        ft=ft,
+        ft_buffer=ft_buffer,
         actuator_buffer=act_d + 1 if act_d > 0 else 0,
         actuator_lag=actuator_lag or cfg["actuator.bandwidth_hz"] > 0,
         friction=friction or any(v > 0 for v in cfg["plant.friction_viscous"])

@@ -558,19 +558,13 @@ def _check_cross(v: dict[str, Any], spec: ModelSpec, facts: "_models.ModelFacts"
         )
     _check_law(v)
     _check_fidelity(v, spec, len(spec.q0))
-    if v["force.profile"] == "human" or v["env.wall"]:
-        # the hand mass and the contact are solved with the plant in one coupled step; the
-        # sensor, actuator and friction stages are not written into that solve yet
-        used = [k for k in ("sensor.ft_rate_hz", "sensor.ft_delay", "actuator.delay",
-                            "actuator.bandwidth_hz") if v[k] > 0]
-        used += [k for k in ("plant.friction_viscous", "plant.friction_coulomb")
-                 if any(x > 0 for x in v[k])]
-        used += ["sensor.accel"] if v["sensor.accel"] == "exact" else []
-        if used:
-            raise ConfigError(
-                f"{used[0]} = {v[used[0]]!r} with the human profile or a surface: expected the "
-                f"default (the coupled human/contact step does not model sensor, actuator or "
-                f"friction dynamics yet)")
+    if (v["force.profile"] == "human" or v["env.wall"]) and v["sensor.accel"] == "exact":
+        # the exact reading closes eq. 52's loop through the arm's own compliance; with the
+        # hand's mass or a contact in the solve that closed form does not hold
+        raise ConfigError(
+            "sensor.accel = 'exact' with the human profile or a surface: expected 'delayed' "
+            "(the exact accelerometer solves eq. 52's loop through the arm alone, not through "
+            "the coupled hand/contact solve)")
     profile = v["force.profile"]
     if profile == "file":
         if not v["force.file"]:

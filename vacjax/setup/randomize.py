@@ -177,7 +177,7 @@ def fidelity_setup(cfg: Config, dist: Mapping[str, Any]) -> Fidelity:
     return fidelity_from_config(
         cfg, accel_delay_max=int(hi("accel_delay")), actuator_delay_max=hi("actuator_delay"),
         accel_lag=hi("accel_bandwidth_hz") > 0, actuator_lag=hi("actuator_bandwidth_hz") > 0,
-        ft=hi("ft_delay") > 0,
+        ft=hi("ft_delay") > 0, ft_delay_max=hi("ft_delay"),
     )
 
 

@@ -46,18 +46,21 @@ class FidelityState(NamedTuple):
 
     acc_buf: (L, n) true handle accelerations of the last L steps (slot k mod L holds step k);
     acc_lp: (n,) accelerometer low-pass output (noise-free); tau_buf: (L, nv) N·m, commanded
-    torques of the last L steps; tau_lag: (nv,) N·m, the lagged applied torque."""
+    torques of the last L steps; tau_lag: (nv,) N·m, the lagged applied torque; ft_buf: (L, n)
+    the wrenches the F/T could sample in the last L steps (a state-dependent wrench: the human)."""
 
     acc_buf: Any
     acc_lp: Any
     tau_buf: Any
     tau_lag: Any
+    ft_buf: Any = None
 
 
 def fidelity_init(fid, n: int, nv: int, dtype) -> FidelityState | None:
     """Zero state (the arm at rest before t = 0); None when every model is ideal, so the default
     step carries nothing new."""
-    if not (fid.accel_buffer or fid.accel_lag or fid.actuator_buffer or fid.actuator_lag):
+    if not (fid.accel_buffer or fid.accel_lag or fid.actuator_buffer or fid.actuator_lag
+            or fid.ft_buffer):
         return None
     zeros = lambda *shape: jnp.zeros(shape, dtype)
     return FidelityState(
@@ -65,6 +68,7 @@ def fidelity_init(fid, n: int, nv: int, dtype) -> FidelityState | None:
         acc_lp=zeros(n) if fid.accel_lag else None,
         tau_buf=zeros(fid.actuator_buffer, nv) if fid.actuator_buffer else None,
         tau_lag=zeros(nv) if fid.actuator_lag else None,
+        ft_buf=zeros(fid.ft_buffer, n) if fid.ft_buffer else None,
     )
 
 
@@ -92,10 +96,24 @@ def ft_sample_step(fd, k: jax.Array) -> jax.Array:
     """Index of the step whose wrench the F/T reads at step k: the latest sample, taken every
     fd.ft_period steps, that is at least fd.ft_delay steps old (0 before the first one).
 
-    The wrench is re-evaluated at the sample's time rather than stored: the human wrench is a
-    function of time (:func:`vacjax.sim.forces.human_wrench`), so no delay line is needed."""
+    A force curve is re-evaluated at the sample's time (:func:`vacjax.sim.forces.human_wrench` is
+    a function of time); the arm-impedance human's wrench depends on the motion and is read from
+    a delay line (:func:`held_wrench`)."""
     j = k - fd.ft_delay
     return jnp.maximum((j // fd.ft_period) * fd.ft_period, 0)
+
+
+def held_wrench(fs: FidelityState, k_sample: jax.Array, k: jax.Array,
+                f_now: jax.Array) -> jax.Array:
+    """The stored wrench of step ``k_sample`` (≤ k; ``f_now`` when it is this step's own sample)
+    from the F/T delay line of a state-dependent wrench."""
+    L = fs.ft_buf.shape[0]
+    return jnp.where(k_sample == k, f_now, fs.ft_buf[jnp.mod(k_sample, L)])
+
+
+def push_wrench(fs: FidelityState, k: jax.Array, f: jax.Array) -> FidelityState:
+    """Store step k's samplable wrench in its slot of the F/T delay line."""
+    return fs._replace(ft_buf=fs.ft_buf.at[jnp.mod(k, fs.ft_buf.shape[0])].set(f))
 
 
 def sense_ft_noise(noisy: bool, inst, k_sample: jax.Array, f: jax.Array, dtype) -> jax.Array:

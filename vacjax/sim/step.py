@@ -65,7 +65,11 @@ def step(setup: Setup, plant: plant_lib.Plant, params: Params, inst: Instance,
     meas = sensing.sense(setup.noisy, inst, state.k, f_true, xdd_prev, dtype)
     if fid.ft:  # sample-and-hold at the sensor's rate, ft_delay steps late
         k_ft = sensing.ft_sample_step(fd, state.k)
-        f_held = forces.human_wrench(inst, k_ft.astype(dtype) * dt, dtype)
+        if fid.ft_buffer:  # the human: the wrench it sampled then, from the delay line
+            f_held = sensing.held_wrench(fs, k_ft, state.k, f_true)
+            fs = sensing.push_wrench(fs, state.k, f_true)
+        else:
+            f_held = forces.human_wrench(inst, k_ft.astype(dtype) * dt, dtype)
         meas = meas._replace(f_meas=sensing.sense_ft_noise(setup.noisy, inst, k_ft, f_held, dtype))
     f_meas = meas.f_meas
     f_filt = state.f_filt
@@ -107,8 +111,10 @@ def step(setup: Setup, plant: plant_lib.Plant, params: Params, inst: Instance,
     # integrate: human wrench at the handle (qfrc = Jᵀ f_h), semi-implicit Euler
     if setup.human or setup.wall:  # hand mass and contact solved with the plant (human.py)
         f_other = touch.f_env if setup.human else touch.f_env + f_true
+        # the linearly implicit friction step joins the coupled solve
+        dyn_c = friction.implicit_dynamics(dyn_true, qvel, fd, dt) if fid.friction else dyn_true
         qacc, _, f_hand = human.coupled_acceleration(
-            dyn_true, J, kin.Jdot_qdot, tau, hand if setup.human else None, f_other)
+            dyn_c, J, kin.Jdot_qdot, tau, hand if setup.human else None, f_other)
         f_true = f_hand if setup.human else f_true  # the wrench the hand applied in the step
     qpos_n, qvel_n = plant_lib.euler(qpos, qvel, qacc, dt)
     xdot_c_n = state.xdot_c + dt * adm.xdd_c
