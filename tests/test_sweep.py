@@ -14,6 +14,9 @@ import pytest
 from vacjax.sim import metrics as met
 from vacjax.studies import sweep
 
+# float32 rounding of two programs XLA fuses differently, grown over a sliding-mode loop
+ROUNDING_RTOL = 1e-3
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SMALL = ROOT / "sweeps" / "small.toml"
 
@@ -193,7 +196,8 @@ def test_calls_spanning_cells_equal_one_chunk_per_call_bit_for_bit(spec, full_st
 def test_calls_spanning_cells_equal_per_cell_runs_to_rounding(spec, full_store):
     """Against the per-cell program with the cell's Params shared by the batch (the layout
     before calls spanned cells): the same numbers to float32 rounding — XLA fuses broadcast
-    and per-row Params differently (seen: ≤ 1.5e-3 relative on chatter_hf, ~1e-6 elsewhere)."""
+    and per-row Params differently, and the sweep's program computes only the store's metrics
+    (seen: ≤ 1.5e-3 relative on chatter_hf, 2.3e-4 on pos_rmse, ~1e-6 elsewhere)."""
     from vacjax.setup import assemble, randomize
     from vacjax.sim import rollout
 
@@ -211,5 +215,29 @@ def test_calls_spanning_cells_equal_per_cell_runs_to_rounding(spec, full_store):
         where = dict(zip([a.name for a in spec.axes], sweep.cell_index_tuple(spec, cell)))
         for m in ("vel_rmse", "pos_rmse", "torque_peak", "in_layer_frac"):
             got = ds[m].isel(where).values
-            np.testing.assert_allclose(got, np.asarray(shared[m]), rtol=1e-4, atol=1e-9,
+            np.testing.assert_allclose(got, np.asarray(shared[m]), rtol=ROUNDING_RTOL, atol=1e-9,
                                        err_msg=f"cell {cell} {m}")
+
+
+def test_a_subset_of_metrics_matches_the_full_program():
+    """A sweep's program returns only its store's metrics (the other accumulators become dead
+    code): the metrics it keeps are the full program's to float32 rounding (XLA fuses the
+    smaller loop differently; seen: 8e-5 relative on a noisy 200-step vel_rmse)."""
+    import dataclasses
+
+    from vacjax.setup import assemble, randomize
+    from vacjax.sim import rollout
+
+    cfg = sweep.config_lib.load("paper-fig8-leading")
+    setup = dataclasses.replace(assemble.setup_from_config(cfg, record_every=0), n_steps=200,
+                                transient_steps=20)
+    params = assemble.params_from_config(cfg)
+    inst = randomize.draw_batch(cfg, {"model_error": 2.0, "ft_noise_std": [0.0, 0.3]},
+                                randomize.cell_keys(1, 0, np.arange(4)))
+    ax = rollout.all_batched(inst)
+    names = ("vel_rmse", "chatter_tv", "diverged")
+    few = rollout.batched_run(setup, None, ax, metrics_only=True, metric_names=names)(params, inst)
+    full = rollout.batched_run(setup, None, ax, metrics_only=True)(params, inst)
+    assert set(few) == set(names)
+    for k in names:
+        np.testing.assert_allclose(np.asarray(few[k]), np.asarray(full[k]), rtol=ROUNDING_RTOL)

@@ -120,7 +120,8 @@ def all_batched(tree: Any) -> Any:
 
 
 def batched_run(setup, params_axes: Any = None, inst_axes: Any = None, *, devices: int = 0,
-                metrics_only: bool = False, lanes: int = 0) -> Callable:
+                metrics_only: bool = False, lanes: int = 0,
+                metric_names: tuple[str, ...] | None = None) -> Callable:
     """``fn(params, inst) -> (metrics, trajectory)`` (or metrics alone), jitted and cached.
 
     ``params_axes``/``inst_axes``: ``in_axes`` pytrees (:func:`batch_axes`);
@@ -130,12 +131,18 @@ def batched_run(setup, params_axes: Any = None, inst_axes: Any = None, *, device
     ``jit`` would re-fuse the batch and change the float rounding). ``lanes`` > 0 (every field
     batched) runs each device's rows as ``lax.map`` over sub-batches of that many lanes: on
     XLA:CPU an instance's rounding depends on its lane and on the vmap's width, so a fixed
-    width makes its bits independent of how many rows a call holds."""
+    width makes its bits independent of how many rows a call holds. ``metric_names``: return
+    only these metrics; the accumulators nothing returned depends on are then dead code that
+    XLA removes from the loop (a sweep of three metrics runs ~1.5× faster on the CPU); the kept
+    metrics agree with the full program's to float32 rounding (the smaller loop fuses
+    differently), and one program's bits stay its own."""
     key = ("run", setup, programs.AxesKey(params_axes), programs.AxesKey(inst_axes), devices,
-           metrics_only, lanes)
+           metrics_only, lanes, metric_names)
 
     def one(params, inst):
         metrics, traj, _ = run(setup, params, inst)
+        if metric_names is not None:
+            metrics = {k: metrics[k] for k in metric_names}
         return metrics if metrics_only else (metrics, traj)
 
     def build():

@@ -33,7 +33,8 @@ def calibrate(plan: Plan, steps: int = 50) -> tuple[float, float]:
     import jax
 
     fn = rollout.batched_run(setup, rollout.all_batched(params), rollout.all_batched(inst),
-                              devices=plan.n_devices, metrics_only=True)
+                              devices=plan.n_devices, metrics_only=True, lanes=plan.lanes,
+                              metric_names=tuple(plan.spec.metrics))
     t0 = time.perf_counter()
     jax.block_until_ready(fn(params, inst))
     t_compile = time.perf_counter() - t0

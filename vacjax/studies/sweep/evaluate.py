@@ -65,11 +65,13 @@ def dispatch_units(plan: Plan, units: Sequence[tuple[int, int]]):
     setup = plan.setups[plan.group_of_cell[units[0][0]]]
     assert all(plan.setups[plan.group_of_cell[c]] == setup for c, _ in units)
     params, inst = _call_inputs(plan, units)
+    names = tuple(plan.spec.metrics)  # the store's metrics only: the rest is dead code
     fn = rollout.batched_run(setup, rollout.all_batched(params), rollout.all_batched(inst),
-                              devices=plan.n_devices, metrics_only=True, lanes=plan.lanes)
+                              devices=plan.n_devices, metrics_only=True, lanes=plan.lanes,
+                              metric_names=names)
     rows = plan.n_devices * plan.call_batch
     fn = compile_progress.compile_program(
-        fn, params, inst, key=("sweep", setup, plan.n_devices, rows, plan.lanes),
+        fn, params, inst, key=("sweep", setup, plan.n_devices, rows, plan.lanes, names),
         what=f"closed loop for {compile_progress.describe_batch(rows, setup)}"
              + (f" on {plan.n_devices} devices" if plan.n_devices > 1 else ""))
     return units, fn(params, inst)
