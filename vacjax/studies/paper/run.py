@@ -132,26 +132,29 @@ def run_all(cfgs: dict[str, config_lib.Config], n: int, n_record: int, seed: int
         m, traj = jax.block_until_ready(fn(P, I))
         m = {k: np.asarray(v) for k, v in m.items()}
         traj = {k: np.asarray(v) for k, v in traj.items()}
-        chunks = [m]
-        # The N instances go through the same compiled program, n_record draws per scenario at a
-        # time (each call is one vmapped batch): on a 2-core CPU a second, metrics-only program
-        # per group would cost more compile time than the recording overhead costs run time.
-        k = per - 1
-        for c in range(1, 0 if quick else -(-n // k)):
-            idx = np.minimum(np.arange(c * k, (c + 1) * k), n - 1)
-            I_c = _stack([_stack([jax.tree.map(lambda a: a[None], assemble.instance_from_config(
-                cfgs[name])), jax.tree.map(lambda a: a[idx], draws[name])]) for name in names])
-            m_c, _ = jax.block_until_ready(fn(P, I_c))
-            chunks.append({key: np.asarray(v) for key, v in m_c.items()})
+        everything = None
+        if not quick and n > per - 1:
+            # every instance of every scenario of the group in one metrics-only call: one batch
+            # fills a GPU (and runs faster than the recording program on a CPU)
+            I_all = _stack([draws[name] for name in names])
+            P_all = _stack([_tile(params[name], n) for name in names])
+            batch = rollout.batched_run(setup, rollout.all_batched(P_all),
+                                        rollout.all_batched(I_all), metrics_only=True)
+            batch = compile_progress.compile_program(
+                batch, P_all, I_all, key=("paper", setup, len(names) * n),
+                what=f"closed loop for {compile_progress.describe_batch(len(names) * n, setup)}")
+            everything = {key: np.asarray(v) for key, v in batch(P_all, I_all).items()}
         for j, name in enumerate(names):
             sl = slice(j * per + 1, (j + 1) * per)
             sub_m = {key: v[sl] for key, v in m.items()}
-            full = {key: np.concatenate([ch[key][sl] for ch in chunks])[:n] for key in m}
+            full = ({key: v[:n] for key, v in sub_m.items()} if everything is None
+                    else {key: v[j * n:(j + 1) * n] for key, v in everything.items()})
             results[name] = Result(cfgs[name], full,
                                    {key: v[j * per:(j + 1) * per] for key, v in traj.items()},
                                    sub_m)
         bar.update(len(names))
-        bar.write(f"  {', '.join(names)}: {len(chunks) * len(names) * per} instance runs in "
+        runs = len(names) * (per + (0 if everything is None else n))
+        bar.write(f"  {', '.join(names)}: {runs} instance runs in "
                   f"{time.perf_counter() - t0:.1f} s", file=sys.stderr)
     bar.close()
     return results
