@@ -112,11 +112,11 @@ def run_all(cfgs: dict[str, config_lib.Config], n: int, n_record: int, seed: int
             prms.append(_tile(params[name], 1 + k))
         P, I = _stack(prms), _stack(insts)
         rec_setup = dataclasses.replace(setup, record_every=1)
-        rec_jobs.append((names, 1 + k, P, I, _aot(rec_setup, P, I, 0 if quick else None)))
+        rec_jobs.append((setup, names, 1 + k, P, I, _aot(rec_setup, P, I, 0 if quick else None)))
     bar = compile_progress.bar(total=len(rec_jobs), desc="compiling", unit="program",
                                disable=not progress)
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
-        futures = [pool.submit(job[4]) for job in rec_jobs]
+        futures = [pool.submit(job[-1]) for job in rec_jobs]
         for _ in concurrent.futures.as_completed(futures):
             bar.update(1)
         compiled = [f.result() for f in futures]
@@ -126,7 +126,7 @@ def run_all(cfgs: dict[str, config_lib.Config], n: int, n_record: int, seed: int
     results: dict[str, Result] = {}
     bar = compile_progress.bar(total=len(cfgs), desc="paper scenarios", unit="scenario",
                                disable=not progress)
-    for (names, per, P, I, _), fn in zip(rec_jobs, compiled):
+    for (setup, names, per, P, I, _), fn in zip(rec_jobs, compiled):
         bar.set_postfix_str(", ".join(n.removeprefix("paper-") for n in names)[:40])
         t0 = time.perf_counter()
         m, traj = jax.block_until_ready(fn(P, I))
