@@ -35,6 +35,8 @@ velocity and position errors use the translational axes, as a Euclidean norm):
 * ``afc_q_margin`` — min over time of 1/ρ(H_w⁻¹Ĥ_w Q) (true H_w) in runs whose accelerometer is
   delayed and fed back (NaN otherwise): the unfiltered delayed loop ẍ_k ≈ … − H_w⁻¹Ĥ_w Q ẍ_{k−d}
   is stable iff it is > 1, so Q·afc_q_margin is the largest stable uniform Q along the path.
+  Sampled every ``MARGIN_EVERY`` steps (10 ms: H_w changes with the posture, slowly): every
+  step it cost the closed loop 29 % of its speed.
 * ``overspeed_max`` — max_i (|ẋ_i| − ẋ_max,i)⁺ (m/s); ``passivity_violations`` — steps where
   ½K̇x̃² > μDx̃̇² on some axis (beyond a float tolerance); ``torque_peak`` — max |τ_cmd| (N·m);
   ``saturation_frac`` — fraction of steps with some joint at its torque limit;
@@ -101,6 +103,8 @@ METRIC_NAMES = (
     "limit_cycle",
     "afc_q_margin",
 ) + interaction.METRIC_NAMES
+MARGIN_EVERY = 10  # steps between samples of afc_q_margin (ρ by ten matrix squarings)
+
 # Per-task-row metrics, each (n,) per instance (the axis "row" in stores).
 ROW_METRIC_NAMES = ("in_layer_rows", "reachability_violation_rows", "gain_conservatism_rows")
 
@@ -346,9 +350,12 @@ def update(acc: Accumulator, rec, terms: StepTerms, setup, plant, params) -> Acc
         (V_rows - acc.V_rows_prev) / dt > -params.eta * jnp.abs(acc.sigma_prev))
     q_margin = acc.q_margin
     if setup.afc and setup.fidelity.accel == "delayed":
-        M = linalg.spd_solve(terms.td_true.H_w, terms.td_hat.H_w * params.Q[None, :])
-        margin = 1.0 / jnp.maximum(afc_loop.spectral_radius(M), 1e-30)
-        q_margin = jnp.where(active, jnp.minimum(q_margin, margin), q_margin)
+        def sampled(q):  # the step counter is shared by the batch, so this stays a branch
+            M = linalg.spd_solve(terms.td_true.H_w, terms.td_hat.H_w * params.Q[None, :])
+            margin = 1.0 / jnp.maximum(afc_loop.spectral_radius(M), 1e-30)
+            return jnp.where(active, jnp.minimum(q, margin), q)
+
+        q_margin = jax.lax.cond(terms.k % MARGIN_EVERY == 0, sampled, lambda q: q, q_margin)
     speed_over = R.maximum([(jnp.abs(rec.xdot) - params.xdot_max)[i] for i in rows_t])
     limit = params.torque_limit
     saturated = R.any_of(R.entries((limit > 0) & (jnp.abs(rec.tau_cmd) >= limit)))
