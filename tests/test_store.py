@@ -254,7 +254,7 @@ def test_sigkill_of_a_sweep_leaves_nothing_or_a_valid_store(moment, small_spec, 
 def test_sigkill_of_simulate_keeps_one_complete_output(tmp_path):
     out = tmp_path / "sim"
     cmd = [sys.executable, "-m", "vacjax.cli", "simulate", "--scenario", "paper-fig7",
-           "--set", "sim.duration=0.2", "--out", str(out)]
+           "--set", "sim.duration=0.2", "--set", "metrics.transient=0.05", "--out", str(out)]
     assert subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True).returncode == 0
     first = (out / "summary.json").read_bytes()
     cmd[cmd.index("sim.duration=0.2")] = "sim.duration=0.3"

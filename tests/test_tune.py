@@ -234,11 +234,12 @@ def test_outputs(spec, uninterrupted):
         for p in spec.params:
             assert p.key.replace(".", "__") in ds
         np.testing.assert_allclose(ds["loss"].values, [h["loss"] for h in ck["history"]])
-    # evaluation.json: every SPEC §7 metric for both gain sets, mean inside its CI
+    # evaluation.json: every metric the run defines (no human or surface here: the coupled-system
+    # ones are not defined) for both gain sets, mean inside its CI
     ev = json.loads((out / "evaluation.json").read_text())
     for gains in ("paper", "tuned"):
         m = ev["metrics"][gains]
-        assert set(m) == set(met.METRIC_NAMES)
+        assert set(m) == set(met.applicable(False))
         r = m["vel_rmse"]
         assert r["n"] == spec.heldout["batch"]
         assert r["ci95"][0] <= r["mean"] <= r["ci95"][1]
