@@ -87,6 +87,33 @@ def test_resume_after_injected_failure_equals_uninterrupted(spec, full_store, tm
     assert again["chunks_written"] == 0
 
 
+def test_a_failure_launching_the_next_call_keeps_the_current_one(spec, full_store, tmp_path,
+                                                                monkeypatch):
+    """The next call is launched before the current one is written: when that launch fails
+    (out of memory, an interrupt), the current call's chunks are still written, then the error
+    propagates, and a resume completes the store bit for bit."""
+    from vacjax.studies.sweep import run as run_mod
+
+    launches = []
+    real = run_mod.dispatch_units
+
+    def failing(plan, units):
+        launches.append(units)
+        if len(launches) == 2:
+            raise KeyboardInterrupt
+        return real(plan, units)
+
+    monkeypatch.setattr(run_mod, "dispatch_units", failing)
+    store = tmp_path / "interrupted.zarr"
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_sweep(spec, store, progress=False, batch=16)  # one chunk a call
+    assert len(launches) == 2
+    assert len(sweep.done_chunks(store)) == len(launches[0]) == 1
+    monkeypatch.setattr(run_mod, "dispatch_units", real)
+    sweep.run_sweep(spec, store, progress=False, batch=16)
+    _assert_same(_load(store), _load(full_store), spec.metrics)
+
+
 def test_one_cell_alone_reproduces_its_bits(spec, full_store, tmp_path):
     cell = 2  # mass_error_scale = 1.0, margin = tight
     store = tmp_path / "cell.zarr"

@@ -158,7 +158,11 @@ def _run_locked(spec, store, chunk, memory_mb, cells, fail_after_chunks, progres
         for k, units in enumerate(calls):
             g = int(plan.group_of_cell[units[0][0]])
             t1 = time.perf_counter()
-            following = dispatch_units(plan, calls[k + 1]) if k + 1 < len(calls) else None
+            failed = None
+            try:
+                following = dispatch_units(plan, calls[k + 1]) if k + 1 < len(calls) else None
+            except BaseException as e:  # write this call's results before giving up
+                following, failed = None, e
             results = collect_units(plan, launched)
             launched = following
             t_compute += time.perf_counter() - t1
@@ -172,6 +176,8 @@ def _run_locked(spec, store, chunk, memory_mb, cells, fail_after_chunks, progres
                 bar.update(len(plan.block(block)))
                 if fail_after_chunks is not None and n_written >= fail_after_chunks:
                     raise RuntimeError(f"injected failure after {n_written} chunks ({FAIL_ENV})")
+            if failed is not None:
+                raise failed
     finally:
         bar.close()
     wall = time.perf_counter() - t0
