@@ -130,6 +130,19 @@ def test_null_space_projector_is_dynamically_consistent(x64_operational):
         assert np.linalg.norm(N_T[i] @ tau0) > 1.0  # and it is not the zero torque
 
 
+def test_null_space_torque_is_the_projector_applied(x64_operational):
+    """The control step's Nᵀ τ₀ (one solve, three products) equals the projector's."""
+    _, _, (Lam, _, _, J, H, N_T) = x64_operational
+    rng = np.random.default_rng(4)
+    taus = rng.normal(0.0, 50.0, (N_STATES, 7))
+    with jax.enable_x64(True):
+        dyn = plant_lib.JointDynamics(H=jnp.asarray(H), bias=jnp.zeros((N_STATES, 7)))
+        got = np.asarray(jax.vmap(plant_lib.null_space_torque)(dyn, jnp.asarray(J),
+                                                               jnp.asarray(Lam), jnp.asarray(taus)))
+    want = np.einsum("nij,nj->ni", N_T, taus)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9 * np.max(np.abs(want)))
+
+
 # --------------------------------------------------------------------------- one control step
 
 

@@ -23,7 +23,9 @@ def log(message: str) -> None:
     sys.stderr.flush()
 
 
-def _signature(args) -> tuple:
+def signature(args) -> tuple:
+    """The pytree structure, shapes and dtypes of ``args``: what a compiled program is specialised
+    to beside its code."""
     import jax
 
     leaves, treedef = jax.tree.flatten(args)
@@ -66,7 +68,7 @@ def compile_program(fn: Callable, *args, what: str, key: Hashable | None = None,
         return build()
     from vacjax.sim import programs  # the package's one program cache
 
-    return programs.cached(("compiled", key, _signature(args)), build)
+    return programs.cached(("compiled", key, signature(args)), build)
 
 
 @contextlib.contextmanager

@@ -104,9 +104,8 @@ def joint_torque(
         # Jᵀ(μ̂ + p̂) compensates only the task-consistent part Jᵀ J̄ᵀ b̂ of C q̇ + G; adding Nᵀ b̂
         # makes the total bias compensation b̂ (gravity included), so the self-motion sees only
         # the posture torque. Nᵀ τ₀ never accelerates the task (J H⁻¹ Nᵀ = 0, Khatib 1987).
-        N_T = plant_lib.null_space_projector(dyn_hat, J, H_w_hat)
         tau_0 = dyn_hat.bias - params.posture_kp * (qpos - q0) - params.posture_kd * qvel
-        tau_cmd = tau_cmd + mm(N_T, tau_0)
+        tau_cmd = tau_cmd + plant_lib.null_space_torque(dyn_hat, J, H_w_hat, tau_0)
     limit = params.torque_limit
     tau = jnp.where(limit > 0, jnp.clip(tau_cmd, -limit, limit), tau_cmd)
     return tau_cmd, tau

@@ -268,23 +268,19 @@ def frames(plant: Plant, qpos: jax.Array, qvel: jax.Array) -> chain_lib.Frames:
     return mjx_frames(plant, qpos, qvel)
 
 
-def state_terms(
-    plant: Plant, qpos: jax.Array, qvel: jax.Array, link_scales: jax.Array,
-    R_ref: jax.Array | None = None,
-) -> tuple[Kinematics, tuple[JointDynamics, ...]]:
-    """Everything a control step needs at (q, q̇), for several mass hypotheses at once.
-
-    Args:
-      qpos, qvel: (nv,) joint angles (rad) and rates (rad/s).
-      link_scales: (k, n_links) link-mass scales relative to the compiled model — row 0 is the
-        true plant, row 1 the controller's believed model, etc.
-      R_ref: (3, 3) reference orientation of the spatial arm's rotational rows
-        (:func:`task_position`); ignored by the planar models.
-
-    Returns:
-      (kinematics, one JointDynamics per row of link_scales).
-    """
+def task_kinematics(plant: Plant, qpos: jax.Array, qvel: jax.Array,
+                    R_ref: jax.Array | None = None, *, own_reference: bool = False) -> Kinematics:
+    """The handle's task-space kinematics alone (no mass hypothesis): what the start of a run
+    needs. ``own_reference``: the spatial arm's rotational rows measured from this state's own
+    orientation (zero at t = 0)."""
     f = frames(plant, qpos, qvel)
+    if own_reference and plant.n >= 6:
+        R_ref = chain_lib.to_array(f.site_mat, plant.dtype)
+    return materialize(_kinematics(plant, f, qvel, R_ref))
+
+
+def _kinematics(plant: Plant, f: chain_lib.Frames, qvel: jax.Array,
+                R_ref: jax.Array | None) -> Kinematics:
     dtype = plant.dtype
     nv = plant.nv
     qv = [qvel[j] for j in range(nv)]
@@ -318,6 +314,27 @@ def state_terms(
     R = C.to_array(f.site_mat, dtype)
     x = task_position(plant.spec, point, R, R_ref)
     kin = Kinematics(x=x, xdot=xdot, J=J, Jdot_qdot=Jdot_qdot, R=R)
+    return kin
+
+
+def state_terms(
+    plant: Plant, qpos: jax.Array, qvel: jax.Array, link_scales: jax.Array,
+    R_ref: jax.Array | None = None,
+) -> tuple[Kinematics, tuple[JointDynamics, ...]]:
+    """Everything a control step needs at (q, q̇), for several mass hypotheses at once.
+
+    Args:
+      qpos, qvel: (nv,) joint angles (rad) and rates (rad/s).
+      link_scales: (k, n_links) link-mass scales relative to the compiled model — row 0 is the
+        true plant, row 1 the controller's believed model, etc.
+      R_ref: (3, 3) reference orientation of the spatial arm's rotational rows
+        (:func:`task_position`); ignored by the planar models.
+
+    Returns:
+      (kinematics, one JointDynamics per row of link_scales).
+    """
+    f = frames(plant, qpos, qvel)
+    kin = _kinematics(plant, f, qvel, R_ref)
     return materialize((kin, joint_dynamics(plant, f, qvel, link_scales)))
 
 
@@ -414,11 +431,13 @@ def safe_sqrt(x: jax.Array, eps: float = 1e-30) -> jax.Array:
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
 
-def dls_damping(J: jax.Array, threshold: float, k0: float) -> jax.Array:
+def dls_damping(J: jax.Array, threshold: float, k0: float,
+                w: jax.Array | None = None) -> jax.Array:
     """k² of the damped least-squares inverse: 0 above the manipulability threshold w₀,
     k₀²(1 − w/w₀)² below it (Nakamura; Buss, 'Introduction to inverse kinematics with Jacobian
-    transpose, pseudoinverse and damped least squares methods', 2004). w = √det(J Jᵀ)."""
-    w = manipulability(J)
+    transpose, pseudoinverse and damped least squares methods', 2004). w = √det(J Jᵀ), computed
+    from J unless the caller has it."""
+    w = manipulability(J) if w is None else w
     ratio = jnp.where(threshold > 0, w / jnp.maximum(threshold, 1e-30), 1.0)
     return jnp.where(ratio < 1.0, (k0 * (1.0 - ratio)) ** 2, 0.0)
 
@@ -455,12 +474,12 @@ def task_dynamics(
         H_w = mm(mm(Jp.T, dyn.H), Jp)
         SG_w = mm(Jp.T, dyn.bias) - mm(H_w, Jdot_qdot)
     elif form == "operational":
-        Hinv_Jt = linalg.spd_solve(dyn.H, J.T)  # (nv, n)
-        Hinv_b = linalg.spd_solve(dyn.H, dyn.bias)
+        L = linalg.cholesky_factor(dyn.H)  # one factorisation for both solves
+        Hinv_Jt = linalg.factored_solve(L, J.T, dyn.H.ndim)  # (nv, n)
+        Hinv_b = linalg.factored_solve(L, dyn.bias, dyn.H.ndim)
         n = J.shape[0]
         Lambda_inv = mm(J, Hinv_Jt) + k2 * jnp.eye(n, dtype=J.dtype)
-        H_w = linalg.spd_inverse(Lambda_inv)
-        H_w = 0.5 * (H_w + H_w.T)
+        H_w = linalg.spd_inverse(Lambda_inv)  # exactly symmetric
         SG_w = mm(H_w, mm(J, Hinv_b) - Jdot_qdot)
     else:  # pragma: no cover
         raise ValueError(f"unknown dynamics form {form!r}")
@@ -473,6 +492,13 @@ def null_space_projector(dyn: JointDynamics, J: jax.Array, H_w: jax.Array) -> ja
     Jbar = mm(linalg.spd_solve(dyn.H, J.T), H_w)  # (nv, n)
     nv = J.shape[1]
     return jnp.eye(nv, dtype=J.dtype) - mm(J.T, Jbar.T)
+
+
+def null_space_torque(dyn: JointDynamics, J: jax.Array, H_w: jax.Array,
+                      tau_0: jax.Array) -> jax.Array:
+    """Nᵀ τ₀ = τ₀ − Jᵀ J̄ᵀ τ₀ with J̄ᵀ τ₀ = Λ J H⁻¹ τ₀ (:func:`null_space_projector` applied to
+    one torque): one solve and three matrix-vector products instead of the (nv, nv) projector."""
+    return tau_0 - mm(J.T, mm(H_w, mm(J, linalg.spd_solve(dyn.H, tau_0))))
 
 
 def forward_dynamics(dyn: JointDynamics, tau: jax.Array) -> jax.Array:

@@ -56,9 +56,14 @@ def _solve_factored(L, b: list[jax.Array]) -> list[jax.Array]:
 
 def spd_solve(A: jax.Array, B: jax.Array) -> jax.Array:
     """A⁻¹ B for SPD A (..., n, n) and B (..., n) or (..., n, m)."""
-    L = cholesky_factor(A)
-    n = A.shape[-1]
-    if B.ndim == A.ndim - 1:
+    return factored_solve(cholesky_factor(A), B, A.ndim)
+
+
+def factored_solve(L, B: jax.Array, ndim: int) -> jax.Array:
+    """A⁻¹ B from A's :func:`cholesky_factor` ``L``; ``ndim`` is A's (B is a vector when it has
+    one axis fewer): one factorisation for several right-hand sides."""
+    n = len(L)
+    if B.ndim == ndim - 1:
         return jnp.stack(_solve_factored(L, [B[..., i] for i in range(n)]), axis=-1)
     cols = []
     for c in range(B.shape[-1]):
@@ -67,11 +72,28 @@ def spd_solve(A: jax.Array, B: jax.Array) -> jax.Array:
 
 
 def spd_inverse(A: jax.Array) -> jax.Array:
-    """A⁻¹ for SPD A (symmetrised)."""
+    """A⁻¹ for SPD A, exactly symmetric: column c from L y = e_c, Lᵀ x = y, where y_i = 0 for
+    i < c and the entries x_i, i ≥ c (the lower triangle) need only x_k, k > i — a third of
+    the work of solving for the identity's columns and symmetrising."""
+    L = cholesky_factor(A)
     n = A.shape[-1]
-    eye = jnp.broadcast_to(jnp.eye(n, dtype=A.dtype), A.shape)
-    X = spd_solve(A, eye)
-    return 0.5 * (X + jnp.swapaxes(X, -1, -2))
+    X: list[list[jax.Array | None]] = [[None] * n for _ in range(n)]
+    for c in range(n):
+        y = {c: 1.0 / L[c][c]}
+        for i in range(c + 1, n):
+            t = -L[i][c] * y[c]
+            for k in range(c + 1, i):
+                t = t - L[i][k] * y[k]
+            y[i] = t / L[i][i]
+        x: dict[int, jax.Array] = {}
+        for i in reversed(range(c, n)):
+            t = y[i]
+            for k in range(i + 1, n):
+                t = t - L[k][i] * x[k]
+            x[i] = t / L[i][i]
+        for i in range(c, n):
+            X[i][c] = X[c][i] = x[i]
+    return jnp.stack([jnp.stack(row, axis=-1) for row in X], axis=-2)
 
 
 def spd_det(A: jax.Array) -> jax.Array:
@@ -84,22 +106,31 @@ def spd_det(A: jax.Array) -> jax.Array:
 
 
 def matmul(A: jax.Array, B: jax.Array) -> jax.Array:
-    """A @ B for small static shapes, unrolled (fuses with neighbouring elementwise ops)."""
+    """A @ B for small static shapes, unrolled (fuses with neighbouring elementwise ops).
+
+    Each entry is sliced out once and reused by every product that reads it: the 7-DoF step
+    holds dozens of these products, and slicing per use tripled their share of the traced
+    program (and of the compile time)."""
+    m, n = A.shape[-2], A.shape[-1]
+    a = [[A[..., i, k] for k in range(n)] for i in range(m)]
     if B.ndim == A.ndim - 1:  # matrix-vector
+        b = [B[..., k] for k in range(n)]
         rows = []
-        for i in range(A.shape[-2]):
-            t = A[..., i, 0] * B[..., 0]
-            for k in range(1, A.shape[-1]):
-                t = t + A[..., i, k] * B[..., k]
+        for i in range(m):
+            t = a[i][0] * b[0]
+            for k in range(1, n):
+                t = t + a[i][k] * b[k]
             rows.append(t)
         return jnp.stack(rows, axis=-1)
+    p = B.shape[-1]
+    b = [[B[..., k, j] for j in range(p)] for k in range(n)]
     out = []
-    for i in range(A.shape[-2]):
+    for i in range(m):
         row = []
-        for j in range(B.shape[-1]):
-            t = A[..., i, 0] * B[..., 0, j]
-            for k in range(1, A.shape[-1]):
-                t = t + A[..., i, k] * B[..., k, j]
+        for j in range(p):
+            t = a[i][0] * b[0][j]
+            for k in range(1, n):
+                t = t + a[i][k] * b[k][j]
             row.append(t)
         out.append(jnp.stack(row, axis=-1))
     return jnp.stack(out, axis=-2)

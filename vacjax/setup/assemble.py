@@ -5,6 +5,8 @@ Everything here runs before tracing, on validated :class:`vacjax.setup.config.Co
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -285,3 +287,14 @@ def from_config(cfg: Config, *, record_every: int | None = None):
         params_from_config(cfg),
         instance_from_config(cfg),
     )
+
+
+def concat_rows(trees) -> Any:
+    """Pytrees of batched rows (Params, Instances) joined along their leading axis, on the host
+    as NumPy: a call's inputs are assembled without thousands of small device operations."""
+    return jax.tree.map(lambda *a: np.concatenate([np.asarray(x) for x in a], axis=0), *trees)
+
+
+def repeat_rows(tree, n: int) -> Any:
+    """A pytree of one row (Params, Instance) repeated as ``n`` rows, on the host."""
+    return jax.tree.map(lambda a: np.repeat(np.asarray(a)[None], n, axis=0), tree)

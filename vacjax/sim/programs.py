@@ -22,6 +22,11 @@ def cached(key: Hashable, build: Callable[[], Any]) -> Any:
     return _CACHE[key]
 
 
+def get(key: Hashable) -> Any:
+    """The program kept under ``key``, or None."""
+    return _CACHE.get(key)
+
+
 def clear() -> None:
     """Forget every compiled program (tests; a changed x64 flag retraces anyway)."""
     _CACHE.clear()

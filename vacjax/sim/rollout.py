@@ -34,9 +34,8 @@ def init_state(setup: Setup, plant: plant_lib.Plant, params: Params, inst: Insta
     dtype = p.dtype
     qpos = inst.q0.astype(dtype)
     qvel = jnp.zeros_like(qpos)
-    kin, _ = plant_lib.state_terms(p, qpos, qvel, jnp.stack([inst.true_scale]))
-    if p.n >= 6:  # spatial arm: orientation error from the initial orientation (plant.task_position)
-        kin, _ = plant_lib.state_terms(p, qpos, qvel, jnp.stack([inst.true_scale]), kin.R)
+    # spatial arm: orientation error from the initial orientation (plant.task_position)
+    kin = plant_lib.task_kinematics(p, qpos, qvel, own_reference=True)
     z = jnp.zeros((p.n,), dtype)
     return SimState(
         qpos=qpos,

@@ -37,7 +37,8 @@ def step(setup: Setup, plant: plant_lib.Plant, params: Params, inst: Instance,
     scales = jnp.stack([inst.true_scale, inst.model_scale]).astype(dtype)
     kin, (dyn_true, dyn_hat) = plant_lib.state_terms(plant, qpos, qvel, scales, state.R0)
     J = kin.J
-    k2 = plant_lib.dls_damping(J, params.dls_threshold, params.dls_damping)
+    w = plant_lib.manipulability(J)
+    k2 = plant_lib.dls_damping(J, params.dls_threshold, params.dls_damping, w)
     td_true = plant_lib.task_dynamics(plant.spec.dynamics, dyn_true, J, kin.Jdot_qdot, k2)
     td_hat = plant_lib.task_dynamics(plant.spec.dynamics, dyn_hat, J, kin.Jdot_qdot, k2)
     x, xdot = kin.x, kin.xdot
@@ -143,7 +144,7 @@ def step(setup: Setup, plant: plant_lib.Plant, params: Params, inst: Instance,
         x_r=adm.ref.x, xdot_r=adm.ref.xdot, sigma=sl.surface.sigma, u=u, tau=tau,
         tau_cmd=tau_cmd, f_h=f_true, f_meas=meas.f_meas, K=sl.K_eff, K0=sl.K0, phi=sl.phi, D=adm.D,
         K_d=adm.K_d, xdd=xdd_true, xdd_meas=meas.xdd_meas, xdd_meas_f=fb.xdd_meas_f,
-        xdd_s=sl.xdd_s, xdd_s_f=fb.xdd_s_f, manipulability=plant_lib.manipulability(J),
+        xdd_s=sl.xdd_s, xdd_s_f=fb.xdd_s_f, manipulability=w,
         diverged=diverged, x_int=hand.x_int if setup.human else None,
         f_env=touch.f_env if setup.wall else None,
     )

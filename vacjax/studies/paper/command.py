@@ -86,8 +86,8 @@ def _main_locked(args, n: int, n_record: int, out: pathlib.Path) -> int:
     log(f"  figures {time.perf_counter() - t0:.1f} s")
     claims = {rd: build_claims(results[rd]) for rd in readings.READINGS}
     short = {rd: {c.id: c.verdict()[0] for c in claims[rd]} for rd in readings.READINGS}
-    ablation = readings.ablate(run_all, build_claims, cfgs, results, short, n, args.seed,
-                               args.quick, log)
+    ablation = readings.ablate(run_all, build_claims, cfgs, results, short, n, n_record,
+                               args.seed, args.quick, log)
     meta = dict(instances=n, recorded=n if args.quick else n_record, seed=args.seed,
                 format=args.format,
                 quick=args.quick, wall_s=time.perf_counter() - t_start,

@@ -80,21 +80,25 @@ def _needs_ablation(verdicts: dict[str, dict[str, str]], cid: str) -> bool:
     return any(verdicts[r][cid] != "holds" for r in READINGS)
 
 
-def ablate(run_all: Callable, build_claims: Callable, cfgs, results, verdicts, n, seed, quick,
-           log) -> dict[str, dict[str, Any]]:
+def ablate(run_all: Callable, build_claims: Callable, cfgs, results, verdicts, n, n_record,
+           seed, quick, log) -> dict[str, dict[str, Any]]:
     """{claim: {"factors": {factor: verdict with that factor reverted}, "deciding": [...]}} for
-    the claims of the experiment-like figures that do not fully hold under some reading."""
+    the claims of the experiment-like figures that do not fully hold under some reading.
+    Only the scenarios of those claims' figures are re-run, with the experiment-like runs'
+    instance counts, so their compiled programs are reused."""
     exp_names = list(idealised_configs(cfgs))
     claims_exp = {c.id: c for c in build_claims(results["experiment-like"])}
     todo = [cid for cid, c in claims_exp.items() if _needs_ablation(verdicts, cid)
             and any(name.replace("paper-", "") in _figure_names(c.figures) for name in exp_names)]
     if not todo:
         return {}
+    figures = set().union(*(_figure_names(claims_exp[cid].figures) for cid in todo))
+    exp_names = [name for name in exp_names if name.replace("paper-", "") in figures]
     out = {cid: {"factors": {}, "deciding": []} for cid in todo}
     for factor, over in ABLATIONS.items():
         log(f"  ablation: {factor} reverted to ideal")
         abl_cfgs = {name: _revert(cfgs[name], over) for name in exp_names}
-        r = {**results["experiment-like"], **run_all(abl_cfgs, n, 1, seed, quick, log=log)}
+        r = {**results["experiment-like"], **run_all(abl_cfgs, n, n_record, seed, quick, log=log)}
         for c in build_claims(r):
             if c.id in out:
                 v, _ = c.verdict()

@@ -17,7 +17,7 @@ from vacjax import compile_progress, provenance, types
 from vacjax.setup import assemble
 from vacjax.setup import config as config_lib
 from vacjax.setup import randomize
-from vacjax.sim import rollout
+from vacjax.sim import programs, rollout
 from vacjax.setup.scenarios import paper as ps
 
 
@@ -58,14 +58,6 @@ def draw_instances(cfg: config_lib.Config, n: int, seed: int) -> types.Instance:
     return inst.replace(model_scale=jnp.broadcast_to(nominal.model_scale, inst.model_scale.shape))
 
 
-def _stack(trees):
-    return jax.tree.map(lambda *a: jnp.concatenate(a, axis=0), *trees)
-
-
-def _tile(tree, n):
-    return jax.tree.map(lambda a: jnp.broadcast_to(a, (n,) + jnp.shape(a)), tree)
-
-
 def _setup(cfg, record_every):
     s = assemble.setup_from_config(cfg, record_every=record_every)
     # Sensor noise with zero std is an exact no-op (x + 0·n), so every Gen3 scenario draws it and
@@ -73,8 +65,9 @@ def _setup(cfg, record_every):
     return dataclasses.replace(s, noisy=True) if cfg["sim.model"] == "gen3_planar3" else s
 
 
-def _aot(setup, params, inst, opt_level):
-    """Lowered batched run (compiled later, possibly in a thread) — the recording program."""
+def _lower_recording(setup, params, inst, opt_level):
+    """The recording program (metrics and trajectories of a batch), lowered; the returned thunk
+    compiles it (in a worker thread: XLA compiles one program per core)."""
     def one(p, i):
         m, traj, _ = rollout.run(setup, p, i)
         return m, traj
@@ -85,6 +78,30 @@ def _aot(setup, params, inst, opt_level):
     n = jax.tree.leaves(inst)[0].shape[0]
     what = f"closed loop for {compile_progress.describe_batch(n, setup)}"
     return lambda: compile_progress.compile_program(lowered, what=what, compiler_options=opts)
+
+
+def recording_programs(batches, opt_level, progress: bool = True) -> list:
+    """One compiled recording program per ``(setup, params, inst)`` of ``batches``, kept for the
+    life of the process under the Setup and the batch's shapes: the idealised reading and the
+    ablations, which change numbers only, reuse the programs of the runs before them. The
+    missing ones are traced here and compiled two at a time."""
+    keys = [("paper-record", setup, opt_level, compile_progress.signature((P, I)))
+            for setup, P, I in batches]
+    todo = {}
+    for key, (setup, P, I) in zip(keys, batches):
+        if programs.get(key) is None and key not in todo:
+            todo[key] = _lower_recording(setup, P, I, opt_level)
+    if todo:
+        bar = compile_progress.bar(total=len(todo), desc="compiling", unit="program",
+                                   disable=not progress)
+        with concurrent.futures.ThreadPoolExecutor(2) as pool:
+            futures = {key: pool.submit(build) for key, build in todo.items()}
+            for _ in concurrent.futures.as_completed(futures.values()):
+                bar.update(1)
+        bar.close()
+        for key, future in futures.items():
+            programs.cached(key, future.result)
+    return [programs.get(key) for key in keys]
 
 
 def run_all(cfgs: dict[str, config_lib.Config], n: int, n_record: int, seed: int, quick: bool,
@@ -99,45 +116,38 @@ def run_all(cfgs: dict[str, config_lib.Config], n: int, n_record: int, seed: int
     draws = {name: draw_instances(cfg, n, seed) for name, cfg in cfgs.items()}
     params = {name: assemble.params_from_config(cfg) for name, cfg in cfgs.items()}
 
-    # --- recording programs: nominal + subset, all groups traced, compiled two at a time -------
+    # --- recording programs: nominal + subset of each scenario, one program per Setup --------
     t0 = time.perf_counter()
-    log(f"  tracing {len(groups)} closed-loop programs …")
-    rec_jobs = []
+    k = n if quick else n_record
+    batches = {}
     for setup, names in groups.items():
-        k = n if quick else n_record
-        insts, prms = [], []
-        for name in names:
-            nominal = jax.tree.map(lambda a: a[None], assemble.instance_from_config(cfgs[name]))
-            insts.append(_stack([nominal, jax.tree.map(lambda a: a[:k], draws[name])]))
-            prms.append(_tile(params[name], 1 + k))
-        P, I = _stack(prms), _stack(insts)
         rec_setup = dataclasses.replace(setup, record_every=1)
-        rec_jobs.append((setup, names, 1 + k, P, I, _aot(rec_setup, P, I, 0 if quick else None)))
-    bar = compile_progress.bar(total=len(rec_jobs), desc="compiling", unit="program",
-                               disable=not progress)
-    with concurrent.futures.ThreadPoolExecutor(2) as pool:
-        futures = [pool.submit(job[-1]) for job in rec_jobs]
-        for _ in concurrent.futures.as_completed(futures):
-            bar.update(1)
-        compiled = [f.result() for f in futures]
-    bar.close()
-    log(f"  recording programs traced and compiled in {time.perf_counter() - t0:.1f} s")
+        for name in names:
+            nominal = assemble.repeat_rows(assemble.instance_from_config(cfgs[name]), 1)
+            inst = assemble.concat_rows([nominal, jax.tree.map(lambda a: a[:k], draws[name])])
+            batches[name] = (rec_setup, assemble.repeat_rows(params[name], 1 + k), inst)
+    fns = dict(zip(batches, recording_programs(list(batches.values()), 0 if quick else None,
+                                               progress)))
+    log(f"  recording programs ready in {time.perf_counter() - t0:.1f} s")
 
     results: dict[str, Result] = {}
     bar = compile_progress.bar(total=len(cfgs), desc="paper scenarios", unit="scenario",
                                disable=not progress)
-    for (setup, names, per, P, I, _), fn in zip(rec_jobs, compiled):
+    for setup, names in groups.items():
         bar.set_postfix_str(", ".join(n.removeprefix("paper-") for n in names)[:40])
         t0 = time.perf_counter()
-        m, traj = jax.block_until_ready(fn(P, I))
-        m = {k: np.asarray(v) for k, v in m.items()}
-        traj = {k: np.asarray(v) for k, v in traj.items()}
+        recorded = {}
+        for name in names:
+            _, P, I = batches[name]
+            m, traj = jax.block_until_ready(fns[name](P, I))
+            recorded[name] = ({key: np.asarray(v)[1:] for key, v in m.items()},
+                              {key: np.asarray(v) for key, v in traj.items()})
         everything = None
-        if not quick and n > per - 1:
+        if not quick and n > k:
             # every instance of every scenario of the group in one metrics-only call: one batch
             # fills a GPU (and runs faster than the recording program on a CPU)
-            I_all = _stack([draws[name] for name in names])
-            P_all = _stack([_tile(params[name], n) for name in names])
+            I_all = assemble.concat_rows([draws[name] for name in names])
+            P_all = assemble.concat_rows([assemble.repeat_rows(params[name], n) for name in names])
             batch = rollout.batched_run(setup, rollout.all_batched(P_all),
                                         rollout.all_batched(I_all), metrics_only=True)
             batch = compile_progress.compile_program(
@@ -145,15 +155,12 @@ def run_all(cfgs: dict[str, config_lib.Config], n: int, n_record: int, seed: int
                 what=f"closed loop for {compile_progress.describe_batch(len(names) * n, setup)}")
             everything = {key: np.asarray(v) for key, v in batch(P_all, I_all).items()}
         for j, name in enumerate(names):
-            sl = slice(j * per + 1, (j + 1) * per)
-            sub_m = {key: v[sl] for key, v in m.items()}
+            sub_m, traj = recorded[name]
             full = ({key: v[:n] for key, v in sub_m.items()} if everything is None
                     else {key: v[j * n:(j + 1) * n] for key, v in everything.items()})
-            results[name] = Result(cfgs[name], full,
-                                   {key: v[j * per:(j + 1) * per] for key, v in traj.items()},
-                                   sub_m)
+            results[name] = Result(cfgs[name], full, traj, sub_m)
         bar.update(len(names))
-        runs = len(names) * (per + (0 if everything is None else n))
+        runs = len(names) * (1 + k + (0 if everything is None else n))
         bar.write(f"  {', '.join(names)}: {runs} instance runs in "
                   f"{time.perf_counter() - t0:.1f} s", file=sys.stderr)
     bar.close()

@@ -46,12 +46,9 @@ def _call_inputs(plan: Plan, units: Sequence[tuple[int, int]]):
         keys = randomize.cell_keys(spec.seed, cell, np.concatenate(slots))
         insts[cell] = jax.device_get(randomize.draw_batch(plan.configs[cell], spec.random, keys))
         params[cell] = jax.device_get(assemble.params_from_config(plan.configs[cell]))
-    # assembled on the host: thousands of small device ops would cost more than the call
-    inst = jax.tree.map(lambda *a: np.concatenate(a, axis=0),
-                        *[jax.tree.map(lambda a: a[k * per:(k + 1) * per], insts[c])
-                          for c, k in order])
-    prm = jax.tree.map(lambda *a: np.repeat(np.stack(a), per, axis=0),
-                       *[params[c] for c, _ in order])
+    inst = assemble.concat_rows([jax.tree.map(lambda a: a[k * per:(k + 1) * per], insts[c])
+                                 for c, k in order])
+    prm = assemble.concat_rows([assemble.repeat_rows(params[c], per) for c, _ in order])
     return prm, inst
 
 
