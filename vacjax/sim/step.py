@@ -100,8 +100,10 @@ def step(setup: Setup, plant: plant_lib.Plant, params: Params, inst: Instance,
     )
 
     # act: actuator latency and lag; exact accelerometer: eq. 52's loop closed in the step
+    # (with the human or a surface the coupled solve below gives q̈ instead)
     tau_app, qacc, fs_act = _actuate_and_accelerate(fid, fd, fs, dyn_true, tau, J, f_true, qvel,
-                                                    first, state.k, dt)
+                                                    first, state.k, dt,
+                                                    accelerate=not (setup.human or setup.wall))
     if fid.accel == "exact":
         fb, u, tau_cmd, tau, tau_app, qacc, fs_act, meas = _close_accel_loop(
             setup, plant, params, inst, fs, fs_act, fb, meas, u, tau_cmd, tau, J, kin, dyn_true,
@@ -156,12 +158,16 @@ def step(setup: Setup, plant: plant_lib.Plant, params: Params, inst: Instance,
     return new_state, record, terms
 
 
-def _actuate_and_accelerate(fid, fd, fs, dyn_true, tau, J, f_true, qvel, first, k, dt):
+def _actuate_and_accelerate(fid, fd, fs, dyn_true, tau, J, f_true, qvel, first, k, dt,
+                            accelerate: bool = True):
     """(applied torque, q̈ of the true plant, sensor/actuator state): the actuator model, then
-    forward dynamics with the joint friction the controller does not know."""
+    forward dynamics with the joint friction the controller does not know (q̈ None unless
+    ``accelerate``)."""
     tau_app = tau
     if fid.actuator_buffer or fid.actuator_lag:
         tau_app, fs, _ = actuator.actuate(fid, fd, fs, tau, first, k, dt)
+    if not accelerate:
+        return tau_app, None, fs
     total = tau_app + mm(J.T, f_true)
     if fid.friction:
         qacc = friction.forward_dynamics(dyn_true, total, qvel, fd, dt)
