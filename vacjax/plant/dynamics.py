@@ -268,14 +268,11 @@ def frames(plant: Plant, qpos: jax.Array, qvel: jax.Array) -> chain_lib.Frames:
     return mjx_frames(plant, qpos, qvel)
 
 
-def task_kinematics(plant: Plant, qpos: jax.Array, qvel: jax.Array,
-                    R_ref: jax.Array | None = None, *, own_reference: bool = False) -> Kinematics:
-    """The handle's task-space kinematics alone (no mass hypothesis): what the start of a run
-    needs. ``own_reference``: the spatial arm's rotational rows measured from this state's own
-    orientation (zero at t = 0)."""
+def initial_kinematics(plant: Plant, qpos: jax.Array, qvel: jax.Array) -> Kinematics:
+    """The handle's task-space kinematics alone (no mass hypothesis), at the start of a run: the
+    spatial arm's rotational rows are measured from this state's own orientation (zero here)."""
     f = frames(plant, qpos, qvel)
-    if own_reference and plant.n >= 6:
-        R_ref = chain_lib.to_array(f.site_mat, plant.dtype)
+    R_ref = chain_lib.to_array(f.site_mat, plant.dtype) if plant.n >= 6 else None
     return materialize(_kinematics(plant, f, qvel, R_ref))
 
 
@@ -475,8 +472,8 @@ def task_dynamics(
         SG_w = mm(Jp.T, dyn.bias) - mm(H_w, Jdot_qdot)
     elif form == "operational":
         L = linalg.cholesky_factor(dyn.H)  # one factorisation for both solves
-        Hinv_Jt = linalg.factored_solve(L, J.T, dyn.H.ndim)  # (nv, n)
-        Hinv_b = linalg.factored_solve(L, dyn.bias, dyn.H.ndim)
+        Hinv_Jt = linalg.factored_solve(L, J.T)  # (nv, n)
+        Hinv_b = linalg.factored_solve(L, dyn.bias)
         n = J.shape[0]
         Lambda_inv = mm(J, Hinv_Jt) + k2 * jnp.eye(n, dtype=J.dtype)
         H_w = linalg.spd_inverse(Lambda_inv)  # exactly symmetric

@@ -56,14 +56,14 @@ def _solve_factored(L, b: list[jax.Array]) -> list[jax.Array]:
 
 def spd_solve(A: jax.Array, B: jax.Array) -> jax.Array:
     """A⁻¹ B for SPD A (..., n, n) and B (..., n) or (..., n, m)."""
-    return factored_solve(cholesky_factor(A), B, A.ndim)
+    return factored_solve(cholesky_factor(A), B)
 
 
-def factored_solve(L, B: jax.Array, ndim: int) -> jax.Array:
-    """A⁻¹ B from A's :func:`cholesky_factor` ``L``; ``ndim`` is A's (B is a vector when it has
-    one axis fewer): one factorisation for several right-hand sides."""
+def factored_solve(L, B: jax.Array) -> jax.Array:
+    """A⁻¹ B from A's :func:`cholesky_factor` ``L`` (B (..., n) or (..., n, m), the leading axes
+    A's): one factorisation for several right-hand sides."""
     n = len(L)
-    if B.ndim == ndim - 1:
+    if B.ndim == jnp.ndim(L[0][0]) + 1:
         return jnp.stack(_solve_factored(L, [B[..., i] for i in range(n)]), axis=-1)
     cols = []
     for c in range(B.shape[-1]):

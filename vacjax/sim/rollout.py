@@ -35,7 +35,7 @@ def init_state(setup: Setup, plant: plant_lib.Plant, params: Params, inst: Insta
     qpos = inst.q0.astype(dtype)
     qvel = jnp.zeros_like(qpos)
     # spatial arm: orientation error from the initial orientation (plant.task_position)
-    kin = plant_lib.task_kinematics(p, qpos, qvel, own_reference=True)
+    kin = plant_lib.initial_kinematics(p, qpos, qvel)
     z = jnp.zeros((p.n,), dtype)
     return SimState(
         qpos=qpos,
