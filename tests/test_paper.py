@@ -107,3 +107,30 @@ def test_quick_run_writes_gallery_and_all_claims(tmp_path):
     assert (out / "idealised" / "fig13.png").exists()
     metrics = np.load(out / "metrics.npz")
     assert all(metrics[k].shape[0] == paper.QUICK_INSTANCES for k in metrics.files)
+
+
+def _draw_or_fail(path, fail):
+    from vacjax.studies import figures
+
+    if fail:
+        raise ValueError(f"cannot draw {path}")
+    plt = figures.pyplot()
+    fig, ax = plt.subplots(figsize=(2.0, 1.5))
+    ax.plot([0, 1], [0, 1])
+    return figures.save(fig, path, "png")
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_drawing_in_workers_returns_each_figure_in_order_and_raises_a_jobs_error(tmp_path,
+                                                                                  workers):
+    from vacjax.studies import figures
+
+    paths = [tmp_path / f"f{i}" for i in range(3)]
+    out = figures.Drawing([(_draw_or_fail, (p, False)) for p in paths], workers).wait()
+    assert out == [p.with_suffix(".png") for p in paths]
+    assert all(p.stat().st_size > 0 for p in out)
+    bad = figures.Drawing([(_draw_or_fail, (tmp_path / "a", False)),
+                           (_draw_or_fail, (tmp_path / "b", True))], workers)
+    with pytest.raises(ValueError, match="cannot draw"):
+        bad.wait()
+    assert (tmp_path / "a.png").exists()  # the figures drawn before the failure are kept

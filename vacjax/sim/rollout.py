@@ -66,6 +66,27 @@ def init_metrics(plant: plant_lib.Plant, setup: Setup | None = None) -> met.Accu
                     coupled=coupled)
 
 
+def with_instance_axis(carry: Any, inst: Instance) -> Any:
+    """``carry`` (a pytree holding one :class:`SimState`) unchanged in value, every leaf but the
+    step counter made to depend on ``inst``. Under ``vmap`` the scan's carry is then batched
+    from its first batching pass: JAX otherwise batches the step once to find which carry
+    leaves the batch reaches (all of them but the counter) and again with those, and the
+    recording program's nested scan doubles that again — most of the time a closed loop takes
+    to trace. ``select(p, x, x)`` is ``x`` (XLA removes it); the counter stays shared by the
+    batch so that what it indexes (delay lines, the margin's branch) stays unbatched."""
+    p = jnp.isnan(inst.q0[0])
+
+    def vary(x):
+        return jax.lax.select(jnp.broadcast_to(p, jnp.shape(x)), x, x)
+
+    def leaf(x):
+        if isinstance(x, SimState):
+            return jax.tree.map(vary, x._replace(k=None))._replace(k=x.k)
+        return jax.tree.map(vary, x)
+
+    return jax.tree.map(leaf, carry, is_leaf=lambda x: isinstance(x, SimState))
+
+
 def _scan_steps(setup, plant, params, inst, carry, n_steps, record):
     def body(c, _):
         state, acc = c
@@ -82,7 +103,8 @@ def run(setup: Setup, params: Params, inst: Instance,
     fields or None, final state). Pure; jit/vmap/grad it freely (see :func:`rollout` for the
     compiled, batched entry point). ``plant`` defaults to :func:`plant_for` ``(setup)``."""
     plant = plant_for(setup) if plant is None else plant
-    carry = (init_state(setup, plant, params, inst), init_metrics(plant, setup))
+    carry = with_instance_axis((init_state(setup, plant, params, inst),
+                                init_metrics(plant, setup)), inst)
     dec = setup.record_every
     if dec > 0:
         n_outer, rem = divmod(setup.n_steps, dec)

@@ -108,3 +108,39 @@ def _save_png(fig, path: pathlib.Path) -> None:
 def add_format_argument(parser, default: str = "png") -> None:
     parser.add_argument("--format", choices=FORMATS, default=default,
                         help="figure file format (PNG at 300 dpi, or vector PDF/SVG)")
+
+
+class Drawing:
+    """Figures drawn in worker processes while the caller goes on: ``Drawing(jobs)`` starts
+    ``fn(*args)`` for each ``(fn, args)`` of ``jobs`` (module-level functions with picklable
+    arguments) and :meth:`wait` returns their results in order. Drawing is single-threaded
+    Python, so a gallery of tens of figures takes as many cores as there are to give; workers
+    are started fresh (``spawn``: the parent runs XLA's threads, which a fork would copy in
+    whatever state they were). With one core, or where processes cannot be started, the jobs
+    run in the caller at :meth:`wait`."""
+
+    def __init__(self, jobs, workers: int | None = None):
+        import os
+
+        self._jobs = list(jobs)
+        n = min(workers or os.cpu_count() or 1, len(self._jobs), 4)
+        self._pool, self._futures = None, None
+        if n > 1:
+            import concurrent.futures
+            import multiprocessing
+
+            try:
+                self._pool = concurrent.futures.ProcessPoolExecutor(
+                    n, mp_context=multiprocessing.get_context("spawn"))
+                self._futures = [self._pool.submit(fn, *args) for fn, args in self._jobs]
+            except (OSError, RuntimeError, NotImplementedError):
+                self._pool, self._futures = None, None
+
+    def wait(self) -> list:
+        """Every job's result, in order; re-raises the first job's error."""
+        if self._futures is None:
+            return [fn(*args) for fn, args in self._jobs]
+        try:
+            return [f.result() for f in self._futures]
+        finally:
+            self._pool.shutdown()

@@ -56,8 +56,26 @@ def main(args) -> int:
         return _main_locked(args, n, n_record, out)
 
 
+def _gallery_jobs(out: pathlib.Path, results, cfgs, fmt) -> list:
+    """(function, arguments) of every figure of the gallery: the experiment-like reading in
+    ``out``, the figures whose idealised reading differs in ``out/idealised``, Fig. 17 of
+    both. Each job gets only the scenarios it draws."""
+    exp, ideal = results["experiment-like"], results["idealised"]
+    jobs = [(_plot_columns, ({k: exp[k] for k in names}, names, out / fig, FIG_TITLES[fig], fmt))
+            for fig, names in ps.FIGURES.items()]
+    ideal_names = set(readings.idealised_configs(cfgs))
+    (out / "idealised").mkdir(exist_ok=True)
+    jobs += [(_plot_columns, ({k: ideal[k] for k in names}, names, out / "idealised" / fig,
+                              FIG_TITLES[fig] + " (idealised)", fmt))
+             for fig, names in ps.FIGURES.items() if ideal_names & set(names)]
+    fig17 = [s for _, s in FIG17]
+    jobs += [(plot_fig17, ({k: exp[k] for k in fig17}, out / "fig17", fmt)),
+             (plot_fig17, ({k: ideal[k] for k in fig17}, out / "idealised" / "fig17", fmt))]
+    return jobs
+
+
 def _main_locked(args, n: int, n_record: int, out: pathlib.Path) -> int:
-    from vacjax.studies import sweep
+    from vacjax.studies import figures, sweep
 
     t_start = time.perf_counter()
     cfgs = load_configs(ps.ALL, args.quick)  # every config error before any work
@@ -72,22 +90,14 @@ def _main_locked(args, n: int, n_record: int, out: pathlib.Path) -> int:
         f"{rd}/{name}/{k}": v for rd, res_rd in results.items() for name, res in res_rd.items()
         for k, v in res.metrics.items()})
     t0 = time.perf_counter()
-    exp = results["experiment-like"]
-    for fig, names in ps.FIGURES.items():
-        _plot_columns(exp, names, out / fig, FIG_TITLES[fig], args.format)
-    ideal_names = set(readings.idealised_configs(cfgs))
-    (out / "idealised").mkdir(exist_ok=True)
-    for fig, names in ps.FIGURES.items():
-        if ideal_names & set(names):
-            _plot_columns(results["idealised"], names, out / "idealised" / fig,
-                          FIG_TITLES[fig] + " (idealised)", args.format)
-    plot_fig17(exp, out / "fig17", args.format)
-    plot_fig17(results["idealised"], out / "idealised" / "fig17", args.format)
-    log(f"  figures {time.perf_counter() - t0:.1f} s")
+    # the gallery is drawn in worker processes while the ablation runs
+    drawing = figures.Drawing(_gallery_jobs(out, results, cfgs, args.format))
     claims = {rd: build_claims(results[rd]) for rd in readings.READINGS}
     short = {rd: {c.id: c.verdict()[0] for c in claims[rd]} for rd in readings.READINGS}
     ablation = readings.ablate(run_all, build_claims, cfgs, results, short, n, n_record,
                                args.seed, args.quick, log)
+    drawing.wait()
+    log(f"  ablation and figures {time.perf_counter() - t0:.1f} s")
     meta = dict(instances=n, recorded=n if args.quick else n_record, seed=args.seed,
                 format=args.format,
                 quick=args.quick, wall_s=time.perf_counter() - t_start,

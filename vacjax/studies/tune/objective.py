@@ -83,7 +83,8 @@ def instance_terms(setup: types.Setup, params: types.Params, inst: types.Instanc
     state = rollout.init_state(setup, plant, params, inst)
     dtype = state.qpos.dtype
     z = jnp.zeros((), dtype)
-    carry = (state, LossAcc(z, z, z, z, z, z, z, jnp.zeros((plant.n,), dtype)))
+    carry = rollout.with_instance_axis(
+        (state, LossAcc(z, z, z, z, z, z, z, jnp.zeros((plant.n,), dtype))), inst)
     body = lambda c, _: (_loss_step(setup, plant, params, inst, chatter_eps, c), None)
     n = setup.n_steps
     if segment > 0 and segment < n:
