@@ -25,6 +25,11 @@ if not hasattr(jax, "enable_x64"):
 if os.environ.get("VACJAX_TEST_CACHE", "1") != "0":
     provenance.enable_compilation_cache()
 
+# The tests run on the devices JAX starts with; starting the backend here makes `vacjax
+# --cpu-devices` (vacjax.xla_flags.apply_cpu_devices) in an in-process CLI test a no-op
+# instead of a change of the device count halfway through the session.
+jax.devices()
+
 
 def run_config(cfg, record_every=1):
     setup, params, inst = assemble.from_config(cfg, record_every=record_every)

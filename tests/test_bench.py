@@ -88,6 +88,33 @@ def test_bad_json_directory_fails_before_work(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
 
 
+def test_negative_cpu_devices_are_refused(capsys):
+    assert cli.main(["--no-cache", "--cpu-devices", "-2", "bench"]) == 2
+    assert "--cpu-devices -2" in capsys.readouterr().err
+
+
+def test_cpu_devices_shard_the_closed_loop_and_the_physics(tmp_path):
+    """``vacjax --cpu-devices 2`` in a fresh process: XLA:CPU has two devices, and (b) runs its
+    batch over both (the JSON says so) and is measured, as (a) is."""
+    import os
+    import pathlib
+    import subprocess
+    import sys
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    env["PYTHONPATH"] = os.pathsep.join([str(root), env.get("PYTHONPATH", "")])
+    js = tmp_path / "b.json"
+    cmd = [sys.executable, "-m", "vacjax", "--cpu-devices", "2", *_argv(tmp_path)[1:],
+           "--batch", "4", "--skip", "c,d,e", "--quiet"]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(js.read_text())
+    (row,) = doc["results"]
+    assert doc["device"].endswith("x2") and row["closed_loop_devices"] == 2
+    assert row["closed_loop_steps_per_s"] > 0 and row["physics_steps_per_s"] > 0
+
+
 def test_short_horizon_is_refused(capsys):
     assert cli.main(["--no-cache", "bench", "--steps", "1"]) == 2
     assert "--steps" in capsys.readouterr().err

@@ -96,3 +96,43 @@ def test_unknown_flag_is_never_added(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/nowhere")
     assert xla_flags.apply() == "unsupported"
     assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/nowhere"
+
+
+# --- one XLA:CPU device per core, for the vacjax command --------------------------------------
+
+DEVICES_PROBE = """
+import sys
+from vacjax import xla_flags
+if sys.argv[1] == "late":
+    import jax
+    jax.devices()
+print("STATUS", xla_flags.apply_cpu_devices(int(sys.argv[2])))
+import jax
+print("DEVICES", jax.local_device_count())
+"""
+
+
+def _devices_probe(xla_flags_env: str, n: int, mode: str = "fresh", extra_env=None):
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    env.update({"XLA_FLAGS": xla_flags_env, "JAX_PLATFORMS": "cpu", **(extra_env or {})})
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    r = subprocess.run([sys.executable, "-c", DEVICES_PROBE, mode, str(n)], env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    out = dict(ln.split()[:2] for ln in r.stdout.splitlines() if ln.split())
+    return out["STATUS"], int(out["DEVICES"])
+
+
+@pytest.mark.parametrize("flags, env, n, status, devices", [
+    ("", {}, 3, "applied", 3),
+    ("--xla_cpu_enable_fast_math=true", {}, 2, "applied", 2),
+    ("--xla_force_host_platform_device_count=1", {}, 4, "user", 1),
+    ("", {"JAX_NUM_CPU_DEVICES": "1"}, 4, "user", 1),
+    ("", {}, 1, "one-core", 1),
+])
+def test_cpu_devices_one_per_core_unless_the_user_chose(flags, env, n, status, devices):
+    assert _devices_probe(flags, n, extra_env=env) == (status, devices)
+
+
+def test_cpu_devices_after_the_backend_started_change_nothing():
+    assert _devices_probe("", 3, mode="late") == ("too-late", 1)

@@ -46,6 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-cache", action="store_true",
                         help="do not use JAX's persistent compilation cache")
     parser.add_argument("--cache-dir", default=None, help="compilation cache directory")
+    parser.add_argument("--cpu-devices", type=int, default=1, metavar="N",
+                        help="XLA:CPU devices to shard a sweep's or the benchmark's batch over "
+                             "(0: one per core; ~2x the throughput of one device on 2 cores; "
+                             "results agree with one device to float32 rounding, not bit for "
+                             "bit; a count in XLA_FLAGS or JAX_NUM_CPU_DEVICES wins) "
+                             "(default: 1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
@@ -54,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     import vacjax  # noqa: F401  (silences mujoco.mjx's optional-backend message)
-    from vacjax import provenance
+    from vacjax import provenance, xla_flags
     from vacjax.setup.config import ConfigError
 
     parser = build_parser()
@@ -62,6 +68,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    if args.cpu_devices < 0:
+        print(f"vacjax: configuration error: --cpu-devices {args.cpu_devices!r}: expected 0 "
+              "(one per core) or a positive count", file=sys.stderr)
+        return 2
+    if args.cpu_devices != 1:
+        xla_flags.apply_cpu_devices(args.cpu_devices or None)
     if not args.no_cache:
         provenance.enable_compilation_cache(args.cache_dir)
     try:

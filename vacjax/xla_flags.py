@@ -107,3 +107,52 @@ def apply() -> str:
         os.environ["XLA_FLAGS"] = f"{flags} {SETTING}".strip()
         status = "applied"
     return status
+
+
+# --------------------------------------------------------------------------------------------
+# One XLA:CPU device per core, for the ``vacjax`` command
+# --------------------------------------------------------------------------------------------
+
+DEVICES_FLAG = "xla_force_host_platform_device_count"
+_USER_DEVICES = re.compile(rf"(^|\s)--{DEVICES_FLAG}(=|\s|$)")
+
+# What :func:`apply_cpu_devices` found: 'applied', 'user' (XLA_FLAGS or JAX_NUM_CPU_DEVICES
+# chooses), 'one-core', 'too-late' (a backend had started: the count stays as it is).
+devices_status: str | None = None
+
+
+def host_cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def apply_cpu_devices(n: int | None = None) -> str:
+    """Give XLA:CPU ``n`` devices (default: one per core) by appending
+    ``--xla_force_host_platform_device_count=n`` to ``XLA_FLAGS``; returns (and stores in
+    :data:`devices_status`) what happened. ``vacjax --cpu-devices N`` calls it.
+
+    Why: one XLA:CPU device runs a batched closed loop on ~1.2 cores of two (its intra-op
+    threads split each small fusion), while the batch sharded over one device per core keeps
+    every core busy (``gen3_planar3``, batch 4096, 2-core CPU: 1.33–1.39 M → 2.84 M steps/s).
+    The sweeps and the benchmark shard their batch over the local devices; a sharded program's
+    results agree with one device's to float32 rounding (XLA:CPU partitions the program's
+    threads differently), not bit for bit, so it is a choice and not the default: a store
+    resumed under another device count mixes the two roundings. A count of the user's own
+    (``XLA_FLAGS`` or ``JAX_NUM_CPU_DEVICES``) is never touched, nor one that comes after a
+    backend started; GPU and TPU runs are unaffected."""
+    global devices_status
+    flags = os.environ.get("XLA_FLAGS", "")
+    n = host_cores() if n is None else n
+    if _USER_DEVICES.search(flags) or os.environ.get("JAX_NUM_CPU_DEVICES"):
+        devices_status = "user"
+    elif n <= 1:
+        devices_status = "one-core"
+    elif backend_started():
+        devices_status = "too-late"
+    else:
+        os.environ["XLA_FLAGS"] = f"{flags} --{DEVICES_FLAG}={n}".strip()
+        devices_status = "applied"
+    return devices_status

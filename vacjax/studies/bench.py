@@ -97,9 +97,10 @@ def _rss_mb() -> float:
 # ------------------------------------------------------------------------------------------
 
 
-def physics_fn(model: str, steps: int):
+def physics_fn(model: str, steps: int, devices: int = 0):
     """(a): jitted ``(body_scale (B, nbody), qpos0 (B, nv)) -> qpos (B, nv)`` after ``steps``
-    ``mjx.step`` calls with per-instance masses."""
+    ``mjx.step`` calls with per-instance masses; ``devices`` > 0 shards the batch over that
+    many local devices, as (b) does."""
     import jax
     from mujoco import mjx
 
@@ -115,14 +116,21 @@ def physics_fn(model: str, steps: int):
         d, _ = jax.lax.scan(lambda d, _: (mjx.step(m, d), None), d, None, length=steps)
         return d.qpos
 
-    return jax.jit(jax.vmap(one)), p
+    batched = jax.vmap(one)
+    if devices > 0:
+        from jax.sharding import Mesh, PartitionSpec as P
+
+        mesh = Mesh(np.array(jax.local_devices()[:devices]), ("instance",))
+        batched = jax.shard_map(batched, mesh=mesh, in_specs=(P("instance"), P("instance")),
+                                out_specs=P("instance"), check_vma=False)
+    return jax.jit(batched), p
 
 
 def prepare_physics(model: str, inst, steps: int):
     """Compiled (a) and its compile time: ``(run, compile_s)``, ``run()`` blocks until done."""
     import jax
 
-    fn, p = physics_fn(model, steps)
+    fn, p = physics_fn(model, steps, closed_loop_devices(inst))
     scale = jax.vmap(p.body_scale)(inst.true_scale.astype(p.dtype))
     q0 = inst.q0.astype(p.dtype)
     t0 = time.perf_counter()
@@ -133,6 +141,16 @@ def prepare_physics(model: str, inst, steps: int):
     return run, compile_s
 
 
+def closed_loop_devices(inst) -> int:
+    """Local devices (b) shards its batch over, as a sweep does: all of them where the batch
+    divides evenly and there are several (the ``vacjax`` command gives XLA:CPU one per core),
+    else 0 (one device, unsharded)."""
+    import jax
+
+    n, batch = jax.local_device_count(), jax.tree.leaves(inst)[0].shape[0]
+    return n if n > 1 and batch % n == 0 else 0
+
+
 def prepare_closed_loop(setup, params, inst):
     """Compiled (b): ``(run, compile_s, metrics)``; the first call (compile + one run) is timed
     and the compile time is that minus one warm run."""
@@ -141,8 +159,8 @@ def prepare_closed_loop(setup, params, inst):
     from vacjax.sim import rollout
 
     axes = rollout.all_batched(inst)
-    run = lambda: jax.block_until_ready(  # noqa: E731
-        rollout.rollout(setup, params, inst, inst_axes=axes))
+    fn = rollout.batched_run(setup, None, axes, devices=closed_loop_devices(inst))
+    run = lambda: jax.block_until_ready(fn(params, inst))  # noqa: E731
     t0 = time.perf_counter()
     out = run()
     first = time.perf_counter() - t0
@@ -199,7 +217,9 @@ def bench_one(model: str, batch: int, steps: int, skip: set[str], *, repeat: int
         runs["a"], row["physics_compile_s"] = prepare_physics(model, inst, steps)
         compile_progress.log(f"compiled MJX physics for {what} in {row['physics_compile_s']:.1f} s")
     if "b" not in skip:
-        compile_progress.log(f"compiling (b) vacjax closed loop for {what} …")
+        row["closed_loop_devices"] = max(closed_loop_devices(inst), 1)
+        on = f" on {row['closed_loop_devices']} devices" if row["closed_loop_devices"] > 1 else ""
+        compile_progress.log(f"compiling (b) vacjax closed loop for {what}{on} …")
         runs["b"], row["compile_s"], metrics = prepare_closed_loop(setup, params, inst)
         compile_progress.log(f"compiled closed loop for {what} in {row['compile_s']:.1f} s")
         row["diverged_frac"] = float(np.mean(np.asarray(metrics["diverged"])))
