@@ -71,9 +71,10 @@ def with_instance_axis(carry: Any, inst: Instance) -> Any:
     step counter made to depend on ``inst``. Under ``vmap`` the scan's carry is then batched
     from its first batching pass: JAX otherwise batches the step once to find which carry
     leaves the batch reaches (all of them but the counter) and again with those, and the
-    recording program's nested scan doubles that again — most of the time a closed loop takes
-    to trace. ``select(p, x, x)`` is ``x`` (XLA removes it); the counter stays shared by the
-    batch so that what it indexes (delay lines, the margin's branch) stays unbatched."""
+    recording program's nested scan doubles that again: a fifth (gen3's metrics program) to
+    a half (a paper recording program) of a closed loop's trace time. ``select(p, x, x)`` is
+    ``x`` (XLA removes it); the counter stays shared by the batch so that what it indexes
+    (delay lines, the margin's branch) stays unbatched."""
     p = jnp.isnan(inst.q0[0])
 
     def vary(x):

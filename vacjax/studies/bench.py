@@ -142,9 +142,9 @@ def prepare_physics(model: str, inst, steps: int):
 
 
 def closed_loop_devices(inst) -> int:
-    """Local devices (b) shards its batch over, as a sweep does: all of them where the batch
-    divides evenly and there are several (the ``vacjax`` command gives XLA:CPU one per core),
-    else 0 (one device, unsharded)."""
+    """Local devices (a) and (b) shard their batch over, as a sweep does: all of them where the
+    batch divides evenly and there are several (``vacjax --cpu-devices 0`` gives XLA:CPU one
+    per core), else 0 (one device, unsharded)."""
     import jax
 
     n, batch = jax.local_device_count(), jax.tree.leaves(inst)[0].shape[0]
