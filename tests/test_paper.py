@@ -134,3 +134,20 @@ def test_drawing_in_workers_returns_each_figure_in_order_and_raises_a_jobs_error
     with pytest.raises(ValueError, match="cannot draw"):
         bad.wait()
     assert (tmp_path / "a.png").exists()  # the figures drawn before the failure are kept
+
+
+def _die_in_a_worker(path):
+    import multiprocessing
+    import os
+
+    if multiprocessing.parent_process() is not None:
+        os._exit(1)  # the worker dies: the pool breaks
+    return _draw_or_fail(path, False)
+
+
+def test_drawing_falls_back_to_the_caller_when_the_workers_break(tmp_path):
+    from vacjax.studies import figures
+
+    paths = [tmp_path / "x", tmp_path / "y"]
+    out = figures.Drawing([(_die_in_a_worker, (p,)) for p in paths], 2).wait()
+    assert out == [p.with_suffix(".png") for p in paths] and all(p.exists() for p in out)

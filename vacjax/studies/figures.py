@@ -120,10 +120,10 @@ class Drawing:
     run in the caller at :meth:`wait`."""
 
     def __init__(self, jobs, workers: int | None = None):
-        import os
+        from vacjax.xla_flags import host_cores
 
         self._jobs = list(jobs)
-        n = min(workers or os.cpu_count() or 1, len(self._jobs), 4)
+        n = min(workers or host_cores(), len(self._jobs), 4)
         self._pool, self._futures = None, None
         if n > 1:
             import concurrent.futures
@@ -137,10 +137,19 @@ class Drawing:
                 self._pool, self._futures = None, None
 
     def wait(self) -> list:
-        """Every job's result, in order; re-raises the first job's error."""
+        """Every job's result, in order; re-raises the first job's error. Jobs whose worker
+        could not run (a broken pool) are drawn here instead."""
         if self._futures is None:
             return [fn(*args) for fn, args in self._jobs]
+        from concurrent.futures.process import BrokenProcessPool
+
+        out = []
         try:
-            return [f.result() for f in self._futures]
+            for (fn, args), future in zip(self._jobs, self._futures):
+                try:
+                    out.append(future.result())
+                except BrokenProcessPool:
+                    out.append(fn(*args))
+            return out
         finally:
             self._pool.shutdown()
