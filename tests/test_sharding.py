@@ -132,3 +132,37 @@ def test_tuning_on_two_devices_equals_one(tmp_path):
     for k in ("controller.lam", "controller.Q", "controller.filter_fc"):
         assert rel[k] < TUNE_RTOL, (k, rel)
     # (δ_H and δ move by up to a few % between device counts: not compared.)
+
+
+PAPER_PROBE = """
+import sys
+import numpy as np
+from vacjax.studies.paper import run as pr
+cfgs = pr.load_configs(["paper-fig9", "paper-fig10"], True)  # one Setup: one metrics call
+res = pr.run_all(cfgs, 4, 1, 0, False, log=lambda s: None, progress=False)
+np.savez(sys.argv[1], **{f"{n}/{k}": v for n, r in res.items() for k, v in r.metrics.items()})
+"""
+
+
+@pytest.mark.slow
+def test_paper_metrics_on_two_devices_equal_one(tmp_path):
+    """The paper's per-group metrics call shards its rows over the local devices
+    (``vacjax --cpu-devices``) and gives one device's metrics to float32 rounding."""
+    got = {}
+    for n in (1, 2):
+        env = dict(os.environ)
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n}"
+        env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+        path = tmp_path / f"m{n}.npz"
+        proc = subprocess.run([sys.executable, "-c", PAPER_PROBE, str(path)], env=env, cwd=ROOT,
+                              capture_output=True, text=True, timeout=TIMEOUT_S)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        assert ("on 2 devices" in proc.stderr) == (n == 2), proc.stderr
+        got[n] = dict(np.load(path))
+    assert got[1].keys() == got[2].keys() and got[1]
+    for k, b in got[1].items():
+        a = got[2][k]
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b), err_msg=k)
+        scale = np.nanmax(np.abs(b)) if np.any(np.isfinite(b)) else 0.0
+        np.testing.assert_allclose(a, b, rtol=SHARD_RTOL, atol=SHARD_ATOL_OF_MAX * scale,
+                                   err_msg=k)

@@ -47,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="do not use JAX's persistent compilation cache")
     parser.add_argument("--cache-dir", default=None, help="compilation cache directory")
     parser.add_argument("--cpu-devices", type=int, default=1, metavar="N",
-                        help="XLA:CPU devices to shard a sweep's or the benchmark's batch over "
+                        help="XLA:CPU devices to shard the batch of a sweep, the paper's "
+                             "metrics runs or the benchmark over "
                              "(0: one per core; ~2x the throughput of one device on 2 cores; "
                              "results agree with one device to float32 rounding, not bit for "
                              "bit; a count in XLA_FLAGS or JAX_NUM_CPU_DEVICES wins) "

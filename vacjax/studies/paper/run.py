@@ -104,6 +104,14 @@ def recording_programs(batches, opt_level, progress: bool = True) -> list:
     return [programs.get(key) for key in keys]
 
 
+def _metrics_devices(rows: int) -> int:
+    """Local devices a group's metrics call shards its rows over: all of them where there are
+    several and they divide the rows (``vacjax --cpu-devices``; results then agree with one
+    device's to float32 rounding), else 0 (the first device, as the committed results)."""
+    n = jax.local_device_count()
+    return n if n > 1 and rows % n == 0 else 0
+
+
 def run_all(cfgs: dict[str, config_lib.Config], n: int, n_record: int, seed: int, quick: bool,
             log=print, progress: bool = True) -> dict[str, Result]:
     """Run every scenario: metrics of ``n`` instances (batched per shared Setup) and trajectories
@@ -148,11 +156,15 @@ def run_all(cfgs: dict[str, config_lib.Config], n: int, n_record: int, seed: int
             # fills a GPU (and runs faster than the recording program on a CPU)
             I_all = assemble.concat_rows([draws[name] for name in names])
             P_all = assemble.concat_rows([assemble.repeat_rows(params[name], n) for name in names])
+            rows = len(names) * n
+            devices = _metrics_devices(rows)
             batch = rollout.batched_run(setup, rollout.all_batched(P_all),
-                                        rollout.all_batched(I_all), metrics_only=True)
+                                        rollout.all_batched(I_all), metrics_only=True,
+                                        devices=devices)
+            on = f" on {devices} devices" if devices else ""
             batch = compile_progress.compile_program(
-                batch, P_all, I_all, key=("paper", setup, len(names) * n),
-                what=f"closed loop for {compile_progress.describe_batch(len(names) * n, setup)}")
+                batch, P_all, I_all, key=("paper", setup, rows, devices),
+                what=f"closed loop for {compile_progress.describe_batch(rows, setup)}{on}")
             everything = {key: np.asarray(v) for key, v in batch(P_all, I_all).items()}
         for j, name in enumerate(names):
             sub_m, traj = recorded[name]
