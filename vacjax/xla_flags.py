@@ -137,13 +137,13 @@ def apply_cpu_devices(n: int | None = None) -> str:
     Why: one XLA:CPU device runs a batched closed loop on ~1.2 cores of two (its intra-op
     threads split each small fusion), while the batch sharded over one device per core keeps
     every core busy (``gen3_planar3``, batch 4096, 2-core CPU: 1.33–1.39 M → 2.84 M steps/s).
-    The sweeps and the benchmark shard their batch over the local devices; a sharded program's
-    results agree with one device's to float32 rounding (XLA:CPU partitions the program's
-    threads differently), not bit for bit, so it is a choice and not the default (a sweep
-    store's fingerprint holds ``XLA_FLAGS``: a resume under another count is refused, as under
-    any other flag). A count of the user's own
-    (``XLA_FLAGS`` or ``JAX_NUM_CPU_DEVICES``) is never touched, nor one that comes after a
-    backend started; GPU and TPU runs are unaffected."""
+    The sweeps, the paper's metrics calls and the benchmark shard their batch over the local
+    devices. A sharded program's results agree with one device's to float32 rounding (XLA:CPU
+    partitions the program's threads differently), not bit for bit, so it is a choice and not
+    the default (a sweep store's fingerprint holds ``XLA_FLAGS``: a resume under another count
+    is refused, as under any other flag). A count of the user's own (``XLA_FLAGS`` or
+    ``JAX_NUM_CPU_DEVICES``) is never touched, nor one that comes after a backend started; GPU
+    and TPU runs are unaffected."""
     global devices_status
     flags = os.environ.get("XLA_FLAGS", "")
     n = host_cores() if n is None else n
