@@ -106,8 +106,9 @@ def recording_programs(batches, opt_level, progress: bool = True) -> list:
 
 def _metrics_devices(rows: int) -> int:
     """Local devices a group's metrics call shards its rows over: all of them where there are
-    several and they divide the rows (``vacjax --cpu-devices``; results then agree with one
-    device's to float32 rounding), else 0 (the first device, as the committed results)."""
+    several and they divide the rows (several GPUs, or ``vacjax --cpu-devices``; results then
+    agree with one device's to float32 rounding), else 0 (the first device, as the committed
+    results)."""
     n = jax.local_device_count()
     return n if n > 1 and rows % n == 0 else 0
 
