@@ -118,11 +118,14 @@ def physics_fn(model: str, steps: int, devices: int = 0):
 
     batched = jax.vmap(one)
     if devices > 0:
-        from jax.sharding import Mesh, PartitionSpec as P
+        from jax.sharding import PartitionSpec as P
 
-        mesh = Mesh(np.array(jax.local_devices()[:devices]), ("instance",))
-        batched = jax.shard_map(batched, mesh=mesh, in_specs=(P("instance"), P("instance")),
-                                out_specs=P("instance"), check_vma=False)
+        from vacjax.studies import sharding
+
+        mesh = sharding.instance_mesh(jax.local_devices()[:devices])
+        rows = P(sharding.AXIS)
+        batched = jax.shard_map(batched, mesh=mesh, in_specs=(rows, rows), out_specs=rows,
+                                check_vma=False)
     return jax.jit(batched), p
 
 
@@ -147,8 +150,9 @@ def closed_loop_devices(inst) -> int:
     per core), else 0 (one device, unsharded)."""
     import jax
 
-    n, batch = jax.local_device_count(), jax.tree.leaves(inst)[0].shape[0]
-    return n if n > 1 and batch % n == 0 else 0
+    from vacjax.studies import sharding
+
+    return sharding.even_devices(jax.tree.leaves(inst)[0].shape[0])
 
 
 def prepare_closed_loop(setup, params, inst):

@@ -22,6 +22,14 @@ def instance_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(devices), (AXIS,))
 
 
+def even_devices(rows: int) -> int:
+    """Local devices a batch of ``rows`` shards over: all of them where there are several and
+    they divide the rows, else 0 (one device, unsharded) — the ``devices`` argument of
+    :func:`vacjax.sim.rollout.batched_run`."""
+    n = jax.local_device_count()
+    return n if n > 1 and rows % n == 0 else 0
+
+
 def shard_batch(tree: Any, devices=None) -> Any:
     """Place every leaf's leading (instance) axis across the local devices.
 

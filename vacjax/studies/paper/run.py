@@ -19,6 +19,7 @@ from vacjax.setup import config as config_lib
 from vacjax.setup import randomize
 from vacjax.sim import programs, rollout
 from vacjax.setup.scenarios import paper as ps
+from vacjax.studies import sharding
 
 
 QUICK_DURATION = {"planar2": 0.6, "gen3_planar3": 0.6}  # s
@@ -104,15 +105,6 @@ def recording_programs(batches, opt_level, progress: bool = True) -> list:
     return [programs.get(key) for key in keys]
 
 
-def _metrics_devices(rows: int) -> int:
-    """Local devices a group's metrics call shards its rows over: all of them where there are
-    several and they divide the rows (several GPUs, or ``vacjax --cpu-devices``; results then
-    agree with one device's to float32 rounding), else 0 (the first device, as the committed
-    results)."""
-    n = jax.local_device_count()
-    return n if n > 1 and rows % n == 0 else 0
-
-
 def run_all(cfgs: dict[str, config_lib.Config], n: int, n_record: int, seed: int, quick: bool,
             log=print, progress: bool = True) -> dict[str, Result]:
     """Run every scenario: metrics of ``n`` instances (batched per shared Setup) and trajectories
@@ -158,7 +150,8 @@ def run_all(cfgs: dict[str, config_lib.Config], n: int, n_record: int, seed: int
             I_all = assemble.concat_rows([draws[name] for name in names])
             P_all = assemble.concat_rows([assemble.repeat_rows(params[name], n) for name in names])
             rows = len(names) * n
-            devices = _metrics_devices(rows)
+            # several GPUs, or vacjax --cpu-devices: one device's metrics to float32 rounding
+            devices = sharding.even_devices(rows)
             batch = rollout.batched_run(setup, rollout.all_batched(P_all),
                                         rollout.all_batched(I_all), metrics_only=True,
                                         devices=devices)
