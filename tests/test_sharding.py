@@ -36,6 +36,15 @@ SHARD_ATOL_OF_MAX = 1e-4
 TIMEOUT_S = 400
 
 
+def _assert_one_device_to_rounding(a, b, name):
+    """``a`` (several devices) equals ``b`` (one) to the float32 rounding allowed above, with
+    NaN (failed instances) in the same places."""
+    np.testing.assert_array_equal(np.isnan(a), np.isnan(b), err_msg=name)
+    scale = np.nanmax(np.abs(b)) if np.any(np.isfinite(b)) else 0.0
+    np.testing.assert_allclose(a, b, rtol=SHARD_RTOL, atol=SHARD_ATOL_OF_MAX * scale,
+                               err_msg=name)
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     from vacjax import provenance
@@ -77,11 +86,7 @@ def test_two_devices_equal_one(reference, tmp_path):
     ds = sweep.open_store(store).load()
     assert ds.attrs["device"].endswith("x2")
     for m in spec.metrics:
-        a, b = ds[m].values, ref[m].values
-        np.testing.assert_array_equal(np.isnan(a), np.isnan(b), err_msg=m)
-        scale = np.nanmax(np.abs(b)) if np.any(np.isfinite(b)) else 0.0
-        np.testing.assert_allclose(a, b, rtol=SHARD_RTOL, atol=SHARD_ATOL_OF_MAX * scale,
-                                   err_msg=m)
+        _assert_one_device_to_rounding(ds[m].values, ref[m].values, m)
     np.testing.assert_array_equal(ds["diverged"].values, ref["diverged"].values)
 
 
@@ -161,8 +166,4 @@ def test_paper_metrics_on_two_devices_equal_one(tmp_path):
         got[n] = dict(np.load(path))
     assert got[1].keys() == got[2].keys() and got[1]
     for k, b in got[1].items():
-        a = got[2][k]
-        np.testing.assert_array_equal(np.isnan(a), np.isnan(b), err_msg=k)
-        scale = np.nanmax(np.abs(b)) if np.any(np.isfinite(b)) else 0.0
-        np.testing.assert_allclose(a, b, rtol=SHARD_RTOL, atol=SHARD_ATOL_OF_MAX * scale,
-                                   err_msg=k)
+        _assert_one_device_to_rounding(got[2][k], b, k)
