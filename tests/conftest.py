@@ -31,6 +31,16 @@ if os.environ.get("VACJAX_TEST_CACHE", "1") != "0":
 jax.devices()
 
 
+def assert_close_to_rounding(a, b, name, *, rtol: float, atol_of_max: float) -> None:
+    """``a`` equals ``b`` to float32 rounding carried through a closed loop: within ``rtol``
+    or ``atol_of_max`` of ``b``'s largest magnitude, with NaN (failed instances) in the same
+    places."""
+    a, b = np.asarray(a), np.asarray(b)
+    np.testing.assert_array_equal(np.isnan(a), np.isnan(b), err_msg=name)
+    scale = np.nanmax(np.abs(b)) if np.any(np.isfinite(b)) else 0.0
+    np.testing.assert_allclose(a, b, rtol=rtol, atol=atol_of_max * scale, err_msg=name)
+
+
 def run_config(cfg, record_every=1):
     setup, params, inst = assemble.from_config(cfg, record_every=record_every)
     metrics, traj = rollout.rollout(setup, params, inst)

@@ -22,6 +22,7 @@ import sys
 import numpy as np
 import pytest
 
+from conftest import assert_close_to_rounding
 from vacjax.studies import sweep
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -37,12 +38,8 @@ TIMEOUT_S = 400
 
 
 def _assert_one_device_to_rounding(a, b, name):
-    """``a`` (several devices) equals ``b`` (one) to the float32 rounding allowed above, with
-    NaN (failed instances) in the same places."""
-    np.testing.assert_array_equal(np.isnan(a), np.isnan(b), err_msg=name)
-    scale = np.nanmax(np.abs(b)) if np.any(np.isfinite(b)) else 0.0
-    np.testing.assert_allclose(a, b, rtol=SHARD_RTOL, atol=SHARD_ATOL_OF_MAX * scale,
-                               err_msg=name)
+    """``a`` (several devices) equals ``b`` (one) to the float32 rounding allowed above."""
+    assert_close_to_rounding(a, b, name, rtol=SHARD_RTOL, atol_of_max=SHARD_ATOL_OF_MAX)
 
 
 @pytest.fixture(scope="module")

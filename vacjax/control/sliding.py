@@ -1,7 +1,8 @@
 """Sliding surfaces, sliding gains and switching laws (SPEC §4–5; paper Section 3).
 
 The choice of surface, gain law, bound and switching law is static (a Python string fixed at
-trace time); the numbers they use are traced and differentiable.
+trace time) or traced per row (:mod:`vacjax.control.options`); the numbers they use are traced
+and differentiable.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from vacjax.control import options
 from vacjax.control.admittance import Reference
 from vacjax.plant.linalg import matmul as mm
 
@@ -190,22 +192,26 @@ def slide(
     """The sliding stage (SPEC §4–5): ẍ_s, σ of the chosen surface, K⁰, the boundary layer
     (constant φ, or φ̇ + λφ = K⁰ started at K⁰(0)/λ) and the switching function."""
     xdd_s = equivalent_acceleration(x, xdot, f_meas, params.M, adm.D, adm.K_d, adm.ref)
-    surf = surface(
-        setup.surface, x=x, xdot=xdot, x_c=x_c, xdot_c=xdot_c, xddot_c=adm.xdd_c,
+    surf = options.choose(setup, params, "surface", lambda kind: surface(
+        kind, x=x, xdot=xdot, x_c=x_c, xdot_c=xdot_c, xddot_c=adm.xdd_c,
         xdot_s=xdot_s, xdd_s=xdd_s, Lambda=params.Lambda,
-    )
-    K0 = sliding_gain(
-        setup.gain, setup.bound, setup.mode, params, xdd_s=xdd_s, xdot=xdot, x=x, f_h=f_meas,
-        ref=adm.ref, coupling=setup.bound_coupling,
-    )
-    if setup.switching == "variable":
-        phi = jnp.where(first, boundary_layer_init(K0, params.lam), phi_state)
-        K_eff = params.lam * phi  # eq. 50
-        phi_next = boundary_layer_step(phi, K0, params.lam, dt)
-    else:
-        phi = params.phi
-        K_eff = K0
-        phi_next = phi_state
-    s_sigma = switching(setup.switching, surf.sigma, phi)
+    ))
+    K0 = options.choose(setup, params, ("gain", "bound", "mode"), lambda g, b, m: sliding_gain(
+        g, b, m, params, xdd_s=xdd_s, xdot=xdot, x=x, f_h=f_meas, ref=adm.ref,
+        coupling=setup.bound_coupling,
+    ))
+
+    def layer(kind):
+        if kind == "variable":
+            phi = jnp.where(first, boundary_layer_init(K0, params.lam), phi_state)
+            K_eff = params.lam * phi  # eq. 50
+            phi_next = boundary_layer_step(phi, K0, params.lam, dt)
+        else:
+            phi = params.phi
+            K_eff = K0
+            phi_next = phi_state
+        return phi, K_eff, phi_next, switching(kind, surf.sigma, phi)
+
+    phi, K_eff, phi_next, s_sigma = options.choose(setup, params, "switching", layer)
     return Sliding(xdd_s=xdd_s, surface=surf, K0=K0, K_eff=K_eff, phi=phi, phi_next=phi_next,
                    s_sigma=s_sigma)

@@ -13,6 +13,7 @@ import numpy as np
 
 from vacjax.sim import environment, forces, human
 from vacjax.setup.config import Config
+from vacjax.control import options
 from vacjax.plant import models
 from vacjax.setup.config import whole_steps
 from vacjax.types import Fidelity, FidelityDraw, Instance, Params, Setup
@@ -179,6 +180,7 @@ def params_from_config(cfg: Config) -> Params:
         st_k1=f("controller.st_k1"),
         st_k2=f("controller.st_k2"),
         delta_H_rows=_delta_H_rows(cfg),
+        law_options=options.codes({n: cfg[k] for n, k in options.CONFIG_KEYS.items()}, _dtype()),
     )
 
 

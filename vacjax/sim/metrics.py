@@ -71,7 +71,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vacjax.control import afc_loop
+from vacjax.control import afc_loop, options
 from vacjax.plant import linalg
 from vacjax.plant.linalg import matmul as mm
 from vacjax.sim import interaction
@@ -322,10 +322,8 @@ def update(acc: Accumulator, rec, terms: StepTerms, setup, plant, params) -> Acc
     e = jnp.where(live, norm_t(rec.xdot - rec.xdot_c), 0.0)
     pos_e = norm_t(rec.x - rec.x_c)
     # x_c − x_r is defined in human-following only (leading has no reference): 0 there
-    if setup.mode == "following":
-        ref_e = norm_t(rec.x_c - rec.x_r)
-    else:
-        ref_e = jnp.zeros((), dtype)
+    ref_e = options.choose(setup, params, "mode", lambda mode: norm_t(rec.x_c - rec.x_r)
+                           if mode == "following" else jnp.zeros((), dtype))
     residual = (params.M * (rec.xdd - terms.xdd_r) + rec.D * (rec.xdot - rec.xdot_r)
                 + rec.K_d * (rec.x - rec.x_r) - rec.f_h)
     res = norm_t(residual)

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vacjax.control import filters
+from vacjax.control import filters, options
 from vacjax.plant import dynamics as plant_lib
 from vacjax.sim import metrics as met
 from vacjax.sim import programs
@@ -44,7 +44,8 @@ def init_state(setup: Setup, plant: plant_lib.Plant, params: Params, inst: Insta
         x0=kin.x,
         x_c=kin.x,
         xdot_c=kin.xdot,
-        K_d=params.K_c.astype(dtype) if setup.mode == "following" else z,
+        K_d=options.choose(setup, params, "mode", lambda mode: params.K_c.astype(dtype)
+                           if mode == "following" else z),
         xdot_s=kin.xdot,
         phi=params.phi.astype(dtype),
         filt_meas=filters.accel_filter_init(z),

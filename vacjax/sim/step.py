@@ -14,7 +14,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from vacjax.control import admittance, afc_loop, baseline, filters, law, sliding
+from vacjax.control import admittance, afc_loop, baseline, filters, law, options, sliding
 from vacjax.plant import dynamics as plant_lib
 from vacjax.plant import friction
 from vacjax.plant.linalg import matmul as mm
@@ -78,10 +78,10 @@ def step(setup: Setup, plant: plant_lib.Plant, params: Params, inst: Instance,
         f_filt = f_meas = baseline.ft_smooth(state.f_filt, meas.f_meas, params.ft_alpha, first)
 
     # admit (SPEC §3), slide (SPEC §4–5), feed back (eq. 52), act (eq. 30 / 52)
-    adm = admittance.admit(
-        setup.mode, params, inst, t=t, x0=state.x0, x=x, xdot=xdot, f_meas=f_meas,
+    adm = options.choose(setup, params, "mode", lambda mode: admittance.admit(
+        mode, params, inst, t=t, x0=state.x0, x=x, xdot=xdot, f_meas=f_meas,
         x_c=state.x_c, xdot_c=state.xdot_c, K_d_prev=state.K_d, dt=dt, law=setup.admittance,
-    )
+    ))
     sl = sliding.slide(
         setup, params, adm, x=x, xdot=xdot, f_meas=f_meas, x_c=state.x_c, xdot_c=state.xdot_c,
         xdot_s=state.xdot_s, phi_state=state.phi, first=first, dt=dt,

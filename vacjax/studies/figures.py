@@ -76,33 +76,35 @@ def output_path(path: str | pathlib.Path, fmt: str | None) -> pathlib.Path:
     return path.with_suffix(f".{fmt}")
 
 
-def save(fig, path: str | pathlib.Path, fmt: str | None = None) -> pathlib.Path:
-    """Write ``fig`` (PNG at 300 dpi, or vector PDF/SVG) and close it; returns the path."""
+def save(fig, path: str | pathlib.Path, fmt: str | None = None, dpi: int = DPI) -> pathlib.Path:
+    """Write ``fig`` (PNG at ``dpi``, 300 by default, or vector PDF/SVG) and close it; returns
+    the path."""
     plt = pyplot()
     path = output_path(path, fmt)
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix == ".png":
-        _save_png(fig, path)
+        _save_png(fig, path, dpi)
     else:
         fig.savefig(path, format=path.suffix[1:])
     plt.close(fig)
     return path
 
 
-def _save_png(fig, path: pathlib.Path) -> None:
-    """300 dpi PNG with a 256-colour palette: line plots and heatmaps use few colours, and the
-    palette keeps committed 300 dpi figures at the size of the former 80–110 dpi ones."""
+def _save_png(fig, path: pathlib.Path, dpi: int = DPI) -> None:
+    """PNG with a 256-colour palette: line plots and heatmaps use few colours, and the palette
+    keeps committed 300 dpi figures at the size of the former 80–110 dpi ones."""
     import io
 
     from PIL import Image
 
     buf = io.BytesIO()
-    fig.savefig(buf, dpi=DPI, format="png")
+    # the intermediate PNG only carries the pixels: stored, not deflated
+    fig.savefig(buf, dpi=dpi, format="png", pil_kwargs={"compress_level": 0})
     buf.seek(0)
     with Image.open(buf) as im:
         rgb = im.convert("RGB")
     pal = rgb.quantize(colors=256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
-    pal.save(path, format="png", optimize=True, dpi=(DPI, DPI))
+    pal.save(path, format="png", optimize=True, dpi=(dpi, dpi))
 
 
 def add_format_argument(parser, default: str = "png") -> None:

@@ -19,7 +19,7 @@ from . import readings
 from .claims import OVERSHOOT, POS_TRACKS, TRACKS, bootstrap_ci, build_claims
 from .gallery import FIG17, FIG_TITLES, _plot_columns, plot_fig17
 from .readings import SUMMARY_METRICS
-from .run import QUICK_INSTANCES, load_configs, run_all
+from .run import QUICK_DPI, QUICK_INSTANCES, load_configs, run_all
 
 
 def register(sub) -> None:
@@ -56,21 +56,22 @@ def main(args) -> int:
         return _main_locked(args, n, n_record, out)
 
 
-def _gallery_jobs(out: pathlib.Path, results, cfgs, fmt) -> list:
+def _gallery_jobs(out: pathlib.Path, results, cfgs, fmt, dpi: int) -> list:
     """(function, arguments) of every figure of the gallery: the experiment-like reading in
     ``out``, the figures whose idealised reading differs in ``out/idealised``, Fig. 17 of
     both. Each job gets only the scenarios it draws."""
     exp, ideal = results["experiment-like"], results["idealised"]
-    jobs = [(_plot_columns, ({k: exp[k] for k in names}, names, out / fig, FIG_TITLES[fig], fmt))
+    jobs = [(_plot_columns, ({k: exp[k] for k in names}, names, out / fig, FIG_TITLES[fig], fmt,
+                             dpi))
             for fig, names in ps.FIGURES.items()]
     ideal_names = set(readings.idealised_configs(cfgs))
     (out / "idealised").mkdir(exist_ok=True)
     jobs += [(_plot_columns, ({k: ideal[k] for k in names}, names, out / "idealised" / fig,
-                              FIG_TITLES[fig] + " (idealised)", fmt))
+                              FIG_TITLES[fig] + " (idealised)", fmt, dpi))
              for fig, names in ps.FIGURES.items() if ideal_names & set(names)]
     fig17 = [s for _, s in FIG17]
-    jobs += [(plot_fig17, ({k: exp[k] for k in fig17}, out / "fig17", fmt)),
-             (plot_fig17, ({k: ideal[k] for k in fig17}, out / "idealised" / "fig17", fmt))]
+    jobs += [(plot_fig17, ({k: exp[k] for k in fig17}, out / "fig17", fmt, dpi)),
+             (plot_fig17, ({k: ideal[k] for k in fig17}, out / "idealised" / "fig17", fmt, dpi))]
     return jobs
 
 
@@ -83,18 +84,19 @@ def _main_locked(args, n: int, n_record: int, out: pathlib.Path) -> int:
         sweep.check_batch_memory("--instances", n, cfg)
     out.mkdir(parents=True, exist_ok=True)
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
-    results = readings.run_readings(
-        lambda *a, **kw: run_all(*a, **kw, progress=not args.no_progress),
-        cfgs, n, n_record, args.seed, args.quick, log)
+    run = lambda *a, **kw: run_all(*a, **kw, progress=not args.no_progress)  # noqa: E731
+    results = readings.run_readings(run, cfgs, n, n_record, args.seed, args.quick, log)
     np.savez_compressed(out / "metrics.npz", **{
         f"{rd}/{name}/{k}": v for rd, res_rd in results.items() for name, res in res_rd.items()
         for k, v in res.metrics.items()})
     t0 = time.perf_counter()
     # the gallery is drawn in worker processes while the ablation runs
-    drawing = figures.Drawing(_gallery_jobs(out, results, cfgs, args.format))
+    # a quick run is a preview: its PNGs at screen resolution (a third of the time to draw)
+    dpi = QUICK_DPI if args.quick else figures.DPI
+    drawing = figures.Drawing(_gallery_jobs(out, results, cfgs, args.format, dpi))
     claims = {rd: build_claims(results[rd]) for rd in readings.READINGS}
     short = {rd: {c.id: c.verdict()[0] for c in claims[rd]} for rd in readings.READINGS}
-    ablation = readings.ablate(run_all, build_claims, cfgs, results, short, n, n_record,
+    ablation = readings.ablate(run, build_claims, cfgs, results, short, n, n_record,
                                args.seed, args.quick, log)
     drawing.wait()
     log(f"  ablation and figures {time.perf_counter() - t0:.1f} s")

@@ -12,7 +12,8 @@ from .run import Result
 PANEL_LETTERS = "abcdefgh"
 
 
-def _plot_columns(results: dict[str, Result], names, path, title, fmt: str = "png"):
+def _plot_columns(results: dict[str, Result], names, path, title, fmt: str = "png",
+                  dpi: int | None = None):
     """Paper-like panels: one column per scenario; rows force, velocity (actual vs admittance,
     with the 5–95 % band of ẋ over the recorded instances), position (following), σ with ±φ,
     the sliding gain (and K⁰). Drawn at print size: 3.4 in per column (one journal column),
@@ -21,10 +22,10 @@ def _plot_columns(results: dict[str, Result], names, path, title, fmt: str = "pn
 
     plt = figures.pyplot()
     with figures.style():
-        return _draw_columns(plt, figures, results, names, path, title, fmt)
+        return _draw_columns(plt, figures, results, names, path, title, fmt, dpi)
 
 
-def _draw_columns(plt, figures, results, names, path, title, fmt):
+def _draw_columns(plt, figures, results, names, path, title, fmt, dpi):
     following = any(results[n].cfg["sim.mode"] == "following" for n in names)
     rows = ["force", "velocity"] + (["position"] if following else []) + ["sigma", "gain"]
     ncol = len(names)
@@ -89,7 +90,7 @@ def _draw_columns(plt, figures, results, names, path, title, fmt):
             f"median vel_rmse {np.nanmedian(m['vel_rmse']) * 1e3:.2f} mm/s, "
             f"chatter_tv {np.nanmedian(m['chatter_tv']):.3g} N/s", fontsize=figures.MIN_FONT)
     figures.suptitle(fig, title, fontsize=9)
-    return figures.save(fig, path, fmt)
+    return figures.save(fig, path, fmt, dpi or figures.DPI)
 
 
 FIG_TITLES = {
@@ -114,7 +115,7 @@ FIG17 = (("constant K\n(Fig. 9)", "paper-fig9"), ("variable K, no AFC\n(Fig. 12)
          ("variable K + filtered AFC\n(Fig. 14)", "paper-fig14"))
 
 
-def plot_fig17(results: dict[str, Result], path, fmt: str = "png"):
+def plot_fig17(results: dict[str, Result], path, fmt: str = "png", dpi: int | None = None):
     """Fig. 17: boxplot of |ẋ − ẋ_c| of the three methods — (a) all samples of the recorded
     instances pooled (like the paper's five runs), (b) per-instance RMS over the N instances."""
     from vacjax.studies import figures
@@ -122,10 +123,10 @@ def plot_fig17(results: dict[str, Result], path, fmt: str = "png"):
     plt = figures.pyplot()
     with figures.style():
         fig, ax = plt.subplots(1, 2, figsize=(7.0, 3.2), constrained_layout=True)
-        return _draw_fig17(figures, fig, ax, results, path, fmt)
+        return _draw_fig17(figures, fig, ax, results, path, fmt, dpi)
 
 
-def _draw_fig17(figures, fig, ax, results, path, fmt):
+def _draw_fig17(figures, fig, ax, results, path, fmt, dpi):
     labels = [lab for lab, _ in FIG17]
     pooled = [_abs_vel_error(results[s]) * 1e3 for _, s in FIG17]
     ax[0].boxplot(pooled, showfliers=True, flierprops=dict(markersize=1, alpha=0.2),
@@ -143,4 +144,4 @@ def _draw_fig17(figures, fig, ax, results, path, fmt):
     ax[1].set_yscale("log")
     figures.suptitle(fig, "Fig. 17 — absolute velocity-tracking error of the three methods",
                      fontsize=9)
-    return figures.save(fig, path, fmt)
+    return figures.save(fig, path, fmt, dpi or figures.DPI)

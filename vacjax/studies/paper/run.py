@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vacjax import compile_progress, provenance, types
+from vacjax.control import options
 from vacjax.setup import assemble
 from vacjax.setup import config as config_lib
 from vacjax.setup import randomize
@@ -24,6 +25,7 @@ from vacjax.studies import sharding
 
 QUICK_DURATION = {"planar2": 0.6, "gen3_planar3": 0.6}  # s
 QUICK_INSTANCES = 8
+QUICK_DPI = 100  # PNG resolution of a quick run's gallery
 
 
 @dataclasses.dataclass
@@ -66,100 +68,147 @@ def _setup(cfg, record_every):
     return dataclasses.replace(s, noisy=True) if cfg["sim.model"] == "gen3_planar3" else s
 
 
-def _lower_recording(setup, params, inst, opt_level):
-    """The recording program (metrics and trajectories of a batch), lowered; the returned thunk
-    compiles it (in a worker thread: XLA compiles one program per core)."""
+def _recording_task(setup, params, inst, opt_level):
+    """The recording program (metrics and trajectories of a batch): a thunk that lowers and
+    compiles it, run in a worker thread — one thread's tracing (which holds the interpreter)
+    overlaps the other's XLA compile (which does not)."""
     def one(p, i):
         m, traj, _ = rollout.run(setup, p, i)
         return m, traj
 
     fn = jax.jit(jax.vmap(one, in_axes=(rollout.all_batched(params), rollout.all_batched(inst))))
-    lowered = fn.lower(params, inst)
     opts = {} if opt_level is None else {"xla_backend_optimization_level": opt_level}
     n = jax.tree.leaves(inst)[0].shape[0]
     what = f"closed loop for {compile_progress.describe_batch(n, setup)}"
-    return lambda: compile_progress.compile_program(lowered, what=what, compiler_options=opts)
+    return lambda: compile_progress.compile_program(fn, params, inst, what=what,
+                                                    compiler_options=opts)
 
 
-def recording_programs(batches, opt_level, progress: bool = True) -> list:
-    """One compiled recording program per ``(setup, params, inst)`` of ``batches``, kept for the
-    life of the process under the Setup and the batch's shapes: the idealised reading and the
-    ablations, which change numbers only, reuse the programs of the runs before them. The
-    missing ones are traced here and compiled two at a time."""
-    keys = [("paper-record", setup, opt_level, compile_progress.signature((P, I)))
-            for setup, P, I in batches]
-    todo = {}
-    for key, (setup, P, I) in zip(keys, batches):
-        if programs.get(key) is None and key not in todo:
-            todo[key] = _lower_recording(setup, P, I, opt_level)
-    if todo:
-        bar = compile_progress.bar(total=len(todo), desc="compiling", unit="program",
-                                   disable=not progress)
-        with concurrent.futures.ThreadPoolExecutor(2) as pool:
-            futures = {key: pool.submit(build) for key, build in todo.items()}
-            for _ in concurrent.futures.as_completed(futures.values()):
-                bar.update(1)
-        bar.close()
-        for key, future in futures.items():
-            programs.cached(key, future.result)
-    return [programs.get(key) for key in keys]
+def _metrics_program(setup, P_all, I_all, devices, rows):
+    """The metrics-only program of a group's instances (kept under the Setup and batch)."""
+    batch = rollout.batched_run(setup, rollout.all_batched(P_all), rollout.all_batched(I_all),
+                                metrics_only=True, devices=devices)
+    on = f" on {devices} devices" if devices else ""
+    return compile_progress.compile_program(
+        batch, P_all, I_all, key=("paper", setup, rows, devices),
+        what=f"closed loop for {compile_progress.describe_batch(rows, setup)}{on}")
 
 
-def run_all(cfgs: dict[str, config_lib.Config], n: int, n_record: int, seed: int, quick: bool,
-            log=print, progress: bool = True) -> dict[str, Result]:
-    """Run every scenario: metrics of ``n`` instances (batched per shared Setup) and trajectories
-    of the nominal instance plus ``n_record`` draws."""
-    groups: dict[types.Setup, list[str]] = {}
-    for name, cfg in cfgs.items():
-        groups.setdefault(_setup(cfg, 0), []).append(name)
-    log(f"vacjax paper: {len(cfgs)} scenarios in {len(groups)} compiled groups, "
-        f"{n} instances each ({n_record} recorded) on {provenance.device()}")
+@dataclasses.dataclass
+class _Plan:
+    """The batches of one :func:`run_all`: scenarios grouped by program, each scenario's draws,
+    Params and recording batch, and each group's metrics-only batch (None in a quick run)."""
+
+    groups: dict[types.Setup, list[str]]
+    draws: dict[str, types.Instance]
+    params: dict[str, types.Params]
+    recording: dict[str, tuple]  # name → (setup, Params, Instance)
+    metrics: dict[types.Setup, tuple | None]  # setup → (Params, Instance, devices, rows)
+    k: int
+
+
+# The program Setups planned in this process: a later run (the idealised reading, an ablation)
+# whose group one of them serves runs on it, so it reuses that program and its rows are computed
+# by the very program of the runs they are compared with.
+_PLANNED: list[types.Setup] = []
+
+
+def _plan(cfgs, n: int, n_record: int, seed: int, quick: bool) -> _Plan:
+    # scenarios that differ only in the law options share one program (those options traced)
+    groups: dict[types.Setup, list[str]] = options.group(
+        {name: _setup(cfg, 0) for name, cfg in cfgs.items()}, known=_PLANNED)
+    _PLANNED.extend(s for s in groups if s not in _PLANNED)
     draws = {name: draw_instances(cfg, n, seed) for name, cfg in cfgs.items()}
     params = {name: assemble.params_from_config(cfg) for name, cfg in cfgs.items()}
-
-    # --- recording programs: nominal + subset of each scenario, one program per Setup --------
-    t0 = time.perf_counter()
     k = n if quick else n_record
-    batches = {}
+    recording, metrics = {}, {}
     for setup, names in groups.items():
         rec_setup = dataclasses.replace(setup, record_every=1)
         for name in names:
             nominal = assemble.repeat_rows(assemble.instance_from_config(cfgs[name]), 1)
             inst = assemble.concat_rows([nominal, jax.tree.map(lambda a: a[:k], draws[name])])
-            batches[name] = (rec_setup, assemble.repeat_rows(params[name], 1 + k), inst)
-    fns = dict(zip(batches, recording_programs(list(batches.values()), 0 if quick else None,
-                                               progress)))
-    log(f"  recording programs ready in {time.perf_counter() - t0:.1f} s")
+            recording[name] = (rec_setup, assemble.repeat_rows(params[name], 1 + k), inst)
+        metrics[setup] = None
+        if not quick and n > k:
+            # every instance of every scenario of the group in one metrics-only call: one batch
+            # fills a GPU (and runs faster than the recording program on a CPU)
+            rows = len(names) * n
+            # several GPUs, or vacjax --cpu-devices: one device's metrics to float32 rounding
+            metrics[setup] = (
+                assemble.concat_rows([assemble.repeat_rows(params[name], n) for name in names]),
+                assemble.concat_rows([draws[name] for name in names]),
+                sharding.even_devices(rows), rows)
+    return _Plan(groups, draws, params, recording, metrics, k)
+
+
+def _recording_key(setup, P, I, opt_level):
+    return ("paper-record", setup, opt_level, compile_progress.signature((P, I)))
+
+
+def prepare(plans, quick: bool, progress: bool = True) -> None:
+    """Compile every program the ``plans`` need that is not compiled yet, two at a time, and
+    keep them for the life of the process under the Setup and the batch's shapes: later runs
+    that change numbers only (the idealised reading, the ablations) reuse them."""
+    opt_level = 0 if quick else None
+    todo = {}
+    for plan in plans:
+        for setup, P, I in plan.recording.values():
+            key = _recording_key(setup, P, I, opt_level)
+            if programs.get(key) is None and key not in todo:
+                todo[key] = _recording_task(setup, P, I, opt_level)
+        for setup, batch in plan.metrics.items():
+            if batch is not None:
+                P_all, I_all, devices, rows = batch
+                key = ("metrics", setup, rows, devices, compile_progress.signature((P_all, I_all)))
+                if programs.get(key) is None and key not in todo:
+                    todo[key] = lambda a=(setup, P_all, I_all, devices, rows): _metrics_program(*a)
+    if not todo:
+        return
+    bar = compile_progress.bar(total=len(todo), desc="compiling", unit="program",
+                               disable=not progress)
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        futures = {key: pool.submit(build) for key, build in todo.items()}
+        for _ in concurrent.futures.as_completed(futures.values()):
+            bar.update(1)
+    bar.close()
+    for key, future in futures.items():
+        programs.cached(key, future.result)
+
+
+def run_all(cfgs: dict[str, config_lib.Config], n: int, n_record: int, seed: int, quick: bool,
+            log=print, progress: bool = True, prepare_also=()) -> dict[str, Result]:
+    """Run every scenario: metrics of ``n`` instances (batched per shared Setup) and trajectories
+    of the nominal instance plus ``n_record`` draws. The programs of the config sets
+    ``prepare_also`` are compiled alongside (for runs that follow)."""
+    plan = _plan(cfgs, n, n_record, seed, quick)
+    log(f"vacjax paper: {len(cfgs)} scenarios in {len(plan.groups)} compiled groups, "
+        f"{n} instances each ({n_record} recorded) on {provenance.device()}")
+    t0 = time.perf_counter()
+    others = [_plan(c, n, n_record, seed, quick) for c in prepare_also if c]
+    prepare([plan, *others], quick, progress)
+    log(f"  programs ready in {time.perf_counter() - t0:.1f} s")
+    opt_level = 0 if quick else None
+    k = plan.k
 
     results: dict[str, Result] = {}
     bar = compile_progress.bar(total=len(cfgs), desc="paper scenarios", unit="scenario",
                                disable=not progress)
-    for setup, names in groups.items():
+    for setup, names in plan.groups.items():
         bar.set_postfix_str(", ".join(n.removeprefix("paper-") for n in names)[:40])
         t0 = time.perf_counter()
         recorded = {}
         for name in names:
-            _, P, I = batches[name]
-            m, traj = jax.block_until_ready(fns[name](P, I))
+            rec_setup, P, I = plan.recording[name]
+            fn = programs.get(_recording_key(rec_setup, P, I, opt_level))
+            m, traj = jax.block_until_ready(fn(P, I))
             recorded[name] = ({key: np.asarray(v)[1:] for key, v in m.items()},
                               {key: np.asarray(v) for key, v in traj.items()})
         everything = None
-        if not quick and n > k:
-            # every instance of every scenario of the group in one metrics-only call: one batch
-            # fills a GPU (and runs faster than the recording program on a CPU)
-            I_all = assemble.concat_rows([draws[name] for name in names])
-            P_all = assemble.concat_rows([assemble.repeat_rows(params[name], n) for name in names])
-            rows = len(names) * n
-            # several GPUs, or vacjax --cpu-devices: one device's metrics to float32 rounding
-            devices = sharding.even_devices(rows)
-            batch = rollout.batched_run(setup, rollout.all_batched(P_all),
-                                        rollout.all_batched(I_all), metrics_only=True,
-                                        devices=devices)
-            on = f" on {devices} devices" if devices else ""
-            batch = compile_progress.compile_program(
-                batch, P_all, I_all, key=("paper", setup, rows, devices),
-                what=f"closed loop for {compile_progress.describe_batch(rows, setup)}{on}")
-            everything = {key: np.asarray(v) for key, v in batch(P_all, I_all).items()}
+        if plan.metrics[setup] is not None:
+            P_all, I_all, devices, rows = plan.metrics[setup]
+            fn = programs.get(("metrics", setup, rows, devices,
+                               compile_progress.signature((P_all, I_all))))
+            everything = {key: np.asarray(v) for key, v in fn(P_all, I_all).items()}
         for j, name in enumerate(names):
             sub_m, traj = recorded[name]
             full = ({key: v[:n] for key, v in sub_m.items()} if everything is None
