@@ -103,3 +103,25 @@ def test_codes_refuse_an_unknown_choice_naming_the_key():
                                          r"conventional\|velocity\|proposed"):
         options.codes({"mode": "leading", "surface": "sliding", "gain": "constant",
                        "bound": "paper", "switching": "sign"})
+
+
+def test_a_traced_option_without_codes_is_refused():
+    setup = dataclasses.replace(assemble.setup_from_config(config.load("paper-fig7")),
+                                gain=options.TRACED)
+    params = assemble.params_from_config(config.load("paper-fig7")).replace(law_options=None)
+    with pytest.raises(ValueError, match=r"Setup.gain = 'traced': expected Params.law_options"):
+        options.choose(setup, params, "gain", lambda g: 0.0)
+
+
+def test_a_known_program_that_serves_a_group_is_reused():
+    setups = {n: paper_run._setup(config.load(n), 0)
+              for n in ("paper-fig14", "paper-fig16", "paper-fig18")}
+    (every,) = options.group(setups)
+    assert every.mode == options.TRACED
+    # the leading-mode scenarios alone would be static; with the program of all three known
+    # they run on it (the ablation re-runs Figs. 14 and 16 with the experiment-like programs)
+    alone = {n: setups[n] for n in ("paper-fig14", "paper-fig16")}
+    (static,) = options.group(alone)
+    assert static.mode == "leading"
+    assert options.group(alone, known=[every]) == {every: ["paper-fig14", "paper-fig16"]}
+    assert options.group(alone, known=[every, static]) == {static: ["paper-fig14", "paper-fig16"]}

@@ -52,6 +52,10 @@ def choose(setup, params, names: str | tuple[str, ...], branch: Callable[..., An
     traced = [n for n in names if getattr(setup, n) == TRACED]
     if not traced:
         return branch(*(getattr(setup, n) for n in names))
+    if getattr(params, "law_options", None) is None:
+        raise ValueError(f"Setup.{traced[0]} = {TRACED!r}: expected Params.law_options, the "
+                         "rows' option codes (vacjax.setup.assemble.params_from_config sets "
+                         "them; vacjax.control.options.codes makes them)")
     combos = list(itertools.product(*(CHOICES[n] for n in traced)))
     outs = []
     for combo in combos:
@@ -110,6 +114,7 @@ def group(setups: dict[str, Any], known=()) -> dict[Any, list[str]]:
     out: dict[Any, list[str]] = {}
     for names in by_key.values():
         m = merged(setups[n] for n in names)
-        m = next((k for k in known if serves(k, m)), m)
+        if m not in known:
+            m = next((k for k in known if serves(k, m)), m)
         out.setdefault(m, []).extend(names)
     return out
