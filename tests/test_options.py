@@ -33,16 +33,19 @@ def _run(setup, params, inst):
 
 # Selecting a branch returns its value exactly, but XLA:CPU fuses the program that computes
 # every branch differently from the one-branch program where a branch's constants fold (the
-# human-leading reference is zero): planar2's rows differ by float32 rounding, carried over the
-# horizon (seen ≤ 3.8e-6 of a trajectory's largest value in 250 steps); gen3_planar3's rows of
-# Figs. 5 and 7 (gain, bound, switching traced) keep the static program's bits.
+# human-leading reference is zero): rows with a traced mode differ by float32 rounding, carried
+# over the horizon (seen ≤ 3.8e-6 of a trajectory's largest value in 250 steps for planar2,
+# 1.3e-5 for Fig. 8c without AFC); gen3_planar3's leading rows (Figs. 5, 7, 8b: gain, bound,
+# switching, AFC and its filter traced) keep the static program's bits.
 OPTIONS_RTOL = 1e-4
-OPTIONS_ATOL_OF_MAX = 2e-5
+OPTIONS_ATOL_OF_MAX = 5e-5
 
 
 @pytest.mark.parametrize("names,traced,bits", [
     (("paper-fig1e", "paper-fig1f", "paper-fig2", "paper-fig3c"), {"mode", "surface"}, False),
     (("paper-fig5-constant", "paper-fig7"), {"gain", "bound", "switching"}, True),
+    (("paper-fig7", "paper-fig8-leading", "paper-fig8-following-noafc"),
+     {"mode", "afc", "filter"}, False),
 ])
 def test_traced_options_equal_each_rows_static_program(names, traced, bits):
     scenarios = {n: _scenario(n) for n in names}
@@ -83,7 +86,7 @@ def test_traced_options_select_the_rows_combination():
     def value(gain, mode):
         p = base.replace(law_options=options.codes(
             {"mode": mode, "surface": "proposed", "gain": gain, "bound": "paper",
-             "switching": "variable"}))
+             "switching": "variable", "afc": False, "filter": "lowpass"}))
         return float(options.choose(setup, p, ("gain", "mode"),
                                     lambda g, m: 10.0 * (g == "reachability") + (m == "following")))
 
@@ -94,7 +97,7 @@ def test_traced_options_select_the_rows_combination():
 def test_merging_refuses_setups_that_differ_in_more_than_the_options():
     a = assemble.setup_from_config(config.load("paper-fig7"))
     with pytest.raises(ValueError, match="more than the law options"):
-        options.merged([a, dataclasses.replace(a, afc=True)])
+        options.merged([a, dataclasses.replace(a, transient_steps=7)])
     assert options.merged([a, a]) == a, "identical Setups stay static"
 
 
@@ -102,7 +105,10 @@ def test_codes_refuse_an_unknown_choice_naming_the_key():
     with pytest.raises(ValueError, match=r"controller\.surface = 'sliding': expected "
                                          r"conventional\|velocity\|proposed"):
         options.codes({"mode": "leading", "surface": "sliding", "gain": "constant",
-                       "bound": "paper", "switching": "sign"})
+                       "bound": "paper", "switching": "sign", "afc": False, "filter": "none"})
+    with pytest.raises(ValueError, match=r"controller\.afc = 1: expected False\|True"):
+        options.codes({"mode": "leading", "surface": "proposed", "gain": "constant",
+                       "bound": "paper", "switching": "sign", "afc": 1, "filter": "none"})
 
 
 def test_a_traced_option_without_codes_is_refused():

@@ -105,6 +105,10 @@ def test_quick_run_writes_gallery_and_all_claims(tmp_path):
         if line.startswith("| **C13**"):
             assert "\\|" in line or "|ẋ" not in line
     assert (out / "idealised" / "fig13.png").exists()
+    from PIL import Image
+
+    with Image.open(out / "fig7.png") as im:  # a quick run's gallery is a screen preview
+        assert round(im.info["dpi"][0]) == paper.QUICK_DPI
     metrics = np.load(out / "metrics.npz")
     assert all(metrics[k].shape[0] == paper.QUICK_INSTANCES for k in metrics.files)
 
@@ -125,8 +129,10 @@ def test_drawing_in_workers_returns_each_figure_in_order_and_raises_a_jobs_error
                                                                                   workers):
     from vacjax.studies import figures
 
-    paths = [tmp_path / f"f{i}" for i in range(3)]
-    out = figures.Drawing([(_draw_or_fail, (p, False)) for p in paths], workers).wait()
+    paths = [tmp_path / f"f{i}" for i in range(5)]
+    drawing = figures.Drawing([(_draw_or_fail, (p, False)) for p in paths[:3]], workers)
+    drawing.submit([(_draw_or_fail, (p, False)) for p in paths[3:]])  # jobs added later
+    out = drawing.wait()
     assert out == [p.with_suffix(".png") for p in paths]
     assert all(p.stat().st_size > 0 for p in out)
     bad = figures.Drawing([(_draw_or_fail, (tmp_path / "a", False)),

@@ -9,7 +9,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from vacjax.control import baseline, filters, super_twisting
+from vacjax.control import baseline, filters, options, super_twisting
 from vacjax.plant import dynamics as plant_lib
 from vacjax.plant.linalg import matmul as mm
 
@@ -36,18 +36,23 @@ def acceleration_feedback(
 ) -> Feedback:
     """u_afc = −Ĥ_w Q (F(ẍ_meas) − F(ẍ_s)) (eq. 52) with the same filter F on both signals,
     each started at its first sample; the identity and zero force without AFC."""
-    if not setup.afc:
-        return Feedback(filt_meas, filt_s, xdd_meas, xdd_s, jnp.zeros_like(xdd_s))
-    fm0 = select(first, filters.accel_filter_init(xdd_meas), filt_meas)
-    fs0 = select(first, filters.accel_filter_init(xdd_s), filt_s)
-    filt_meas, xdd_meas_f = filters.accel_filter_step(
-        fm0, xdd_meas, params.filter_fc, params.psmf_R, dt, setup.filter
-    )
-    filt_s, xdd_s_f = filters.accel_filter_step(
-        fs0, xdd_s, params.filter_fc, params.psmf_R, dt, setup.filter
-    )
-    u_afc = -mm(H_w_hat, params.Q * (xdd_meas_f - xdd_s_f))
-    return Feedback(filt_meas, filt_s, xdd_meas_f, xdd_s_f, u_afc)
+    def feedback(afc, kind):
+        if not afc:
+            return Feedback(filt_meas, filt_s, xdd_meas, xdd_s, jnp.zeros_like(xdd_s))
+        fm0 = select(first, filters.accel_filter_init(xdd_meas), filt_meas)
+        fs0 = select(first, filters.accel_filter_init(xdd_s), filt_s)
+        fm, xdd_meas_f = filters.accel_filter_step(
+            fm0, xdd_meas, params.filter_fc, params.psmf_R, dt, kind
+        )
+        fs, xdd_s_f = filters.accel_filter_step(
+            fs0, xdd_s, params.filter_fc, params.psmf_R, dt, kind
+        )
+        u_afc = -mm(H_w_hat, params.Q * (xdd_meas_f - xdd_s_f))
+        return Feedback(fm, fs, xdd_meas_f, xdd_s_f, u_afc)
+
+    if setup.afc is False:  # the filter is not run: no branch per filter kind
+        return feedback(False, None)
+    return options.choose(setup, params, ("afc", "filter"), feedback)
 
 
 def control_force(

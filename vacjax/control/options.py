@@ -1,12 +1,14 @@
-"""The law's code-selecting options — ``mode``, ``surface``, ``gain``, ``bound``, ``switching`` —
-either static or traced.
+"""The law's code-selecting options — ``mode``, ``surface``, ``gain``, ``bound``, ``switching``,
+``afc`` and its ``filter`` — either static or traced.
 
 A static option (the Setup's field a Python string) traces only its own branch: the compiled
 step is the one written for that choice. A **traced** option (the field set to :data:`TRACED`)
 computes every branch and selects per row by the code in ``Params.law_options``, so scenarios
-that differ only in these options — the paper's Figs. 1–3, 5–7, 9–12 — run in one compiled
-program (each row its own choice). Every branch is a handful of element-wise operations, and a
-select returns exactly the chosen branch's value.
+that differ only in these options — the paper's Figs. 1–3, Figs. 5–8, Figs. 9–18 — run in one
+compiled program (each row its own choice). Every branch is a handful of element-wise
+operations (AFC: two filter chains and a matrix-vector product), and a select returns exactly
+the chosen branch's value. AFC and its filter stay static where the accelerometer is read
+``exact``: that loop is solved in the step for the chosen filter (an affine one) alone.
 """
 
 from __future__ import annotations
@@ -26,10 +28,15 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "gain": ("constant", "reachability"),
     "bound": ("measured", "paper", "corrected"),
     "switching": ("sign", "saturation", "variable"),
+    "afc": (False, True),
+    "filter": ("none", "lowpass", "psmf", "lowpass_psmf"),
 }
 NAMES = tuple(CHOICES)
 CONFIG_KEYS = {"mode": "sim.mode", "surface": "controller.surface", "gain": "controller.gain",
-               "bound": "controller.bound", "switching": "controller.switching"}
+               "bound": "controller.bound", "switching": "controller.switching",
+               "afc": "controller.afc", "filter": "controller.filter"}
+# options solved in closed form with the exact accelerometer (sim/step.py: _close_accel_loop)
+EXACT_STATIC = ("afc", "filter")
 
 
 def codes(values: dict[str, str], dtype=jnp.float32) -> jax.Array:
@@ -37,9 +44,10 @@ def codes(values: dict[str, str], dtype=jnp.float32) -> jax.Array:
     out = []
     for name in NAMES:
         value = values[name]
-        if value not in CHOICES[name]:
+        if (value not in CHOICES[name]
+                or isinstance(value, bool) != isinstance(CHOICES[name][0], bool)):
             raise ValueError(f"{CONFIG_KEYS[name]} = {value!r}: expected "
-                             f"{'|'.join(CHOICES[name])}")
+                             f"{'|'.join(map(str, CHOICES[name]))}")
         out.append(CHOICES[name].index(value))
     return jnp.asarray(out, dtype)
 
@@ -75,33 +83,50 @@ def _select(which: jax.Array, xs) -> jax.Array:
     return jax.lax.select_n(jnp.broadcast_to(which, xs[0].shape) if xs[0].ndim else which, *xs)
 
 
+def static(setup, name: str) -> Any:
+    """The Setup's value of option ``name``, which must not be traced there."""
+    value = getattr(setup, name)
+    if value == TRACED:
+        raise ValueError(f"Setup.{name} = {TRACED!r}: expected a static choice here (one of "
+                         f"{CHOICES[name]})")
+    return value
+
+
+def traceable(setup) -> tuple[str, ...]:
+    """The options ``setup``'s program can trace."""
+    if setup.fidelity.accel == "exact":
+        return tuple(n for n in NAMES if n not in EXACT_STATIC)
+    return NAMES
+
+
 def merged(setups: Iterable) -> Any:
     """The one Setup that serves every Setup of ``setups``: the options in which they differ
     traced, every other field the same. ValueError where another field differs."""
     setups = list(setups)
     first = setups[0]
     over = {}
-    for name in NAMES:
+    for name in traceable(first):
         if len({getattr(s, name) for s in setups}) > 1:
             over[name] = TRACED
     out = dataclasses.replace(first, **over)
     for s in setups[1:]:
         if dataclasses.replace(s, **over) != out:
             raise ValueError("setups differ in more than the law options "
-                             f"{', '.join(NAMES)}")
+                             f"{', '.join(traceable(first))}")
     return out
 
 
 def shape_key(setup) -> Any:
     """The Setup with every law option traced: Setups with the same key can share a program."""
-    return dataclasses.replace(setup, **{n: TRACED for n in NAMES})
+    return dataclasses.replace(setup, **{n: TRACED for n in traceable(setup)})
 
 
 def serves(program, setup) -> bool:
     """Whether the ``program`` Setup runs ``setup``'s rows: the same but for options that
     ``program`` traces."""
     return shape_key(program) == shape_key(setup) and all(
-        getattr(program, n) in (TRACED, getattr(setup, n)) for n in NAMES)
+        getattr(program, n) == TRACED or getattr(program, n) == getattr(setup, n)
+        for n in NAMES)
 
 
 def group(setups: dict[str, Any], known=()) -> dict[Any, list[str]]:

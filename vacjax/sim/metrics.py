@@ -346,14 +346,18 @@ def update(acc: Accumulator, rec, terms: StepTerms, setup, plant, params) -> Acc
     V_rows = 0.5 * jnp.diagonal(terms.td_true.H_w) * sigma * sigma
     viol_rows = acc.outside_rows_prev & (
         (V_rows - acc.V_rows_prev) / dt > -params.eta * jnp.abs(acc.sigma_prev))
-    q_margin = acc.q_margin
-    if setup.afc and setup.fidelity.accel == "delayed":
+    def afc_margin(afc):
+        if not (afc and setup.fidelity.accel == "delayed"):
+            return acc.q_margin
+
         def sampled(q):  # the step counter is shared by the batch, so this stays a branch
             M = linalg.spd_solve(terms.td_true.H_w, terms.td_hat.H_w * params.Q[None, :])
             margin = 1.0 / jnp.maximum(afc_loop.spectral_radius(M), 1e-30)
             return jnp.where(active, jnp.minimum(q, margin), q)
 
-        q_margin = jax.lax.cond(terms.k % MARGIN_EVERY == 0, sampled, lambda q: q, q_margin)
+        return jax.lax.cond(terms.k % MARGIN_EVERY == 0, sampled, lambda q: q, acc.q_margin)
+
+    q_margin = options.choose(setup, params, "afc", afc_margin)
     speed_over = R.maximum([(jnp.abs(rec.xdot) - params.xdot_max)[i] for i in rows_t])
     limit = params.torque_limit
     saturated = R.any_of(R.entries((limit > 0) & (jnp.abs(rec.tau_cmd) >= limit)))

@@ -8,17 +8,26 @@ batched, the device count), so a second call with new numbers never retraces.
 
 from __future__ import annotations
 
+import threading
 from typing import Any, Callable, Hashable
 
 import jax
 
 _CACHE: dict[Hashable, Any] = {}
+_LOCK = threading.Lock()
+_BUILDING: dict[Hashable, threading.Lock] = {}
 
 
 def cached(key: Hashable, build: Callable[[], Any]) -> Any:
-    """``build()`` once per ``key`` for the life of the process."""
-    if key not in _CACHE:
-        _CACHE[key] = build()
+    """``build()`` once per ``key`` for the life of the process (threads asking for the same
+    key wait for the one that builds it)."""
+    if key in _CACHE:
+        return _CACHE[key]
+    with _LOCK:
+        lock = _BUILDING.setdefault(key, threading.Lock())
+    with lock:
+        if key not in _CACHE:
+            _CACHE[key] = build()
     return _CACHE[key]
 
 

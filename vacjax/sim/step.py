@@ -183,16 +183,17 @@ def _close_accel_loop(setup, plant, params, inst, fs, fs_act, fb, meas, u, tau_c
     plus noise); with AFC the correction δ of :func:`vacjax.control.afc_loop.loop_correction`
     makes u_afc = −Ĥ_w Q (F(α ẍ + β) − F(ẍ_s)) hold with this step's own ẍ (eq. 52)."""
     fid, fd = setup.fidelity, inst.fidelity
+    afc, kind = options.static(setup, "afc"), options.static(setup, "filter")
     a_acc = sensing.lag_pole(fd.accel_bandwidth, dt) if fid.accel_lag else jnp.zeros((), u.dtype)
     alpha = 1.0 - a_acc
     beta = meas.xdd_meas
     delta = None
-    if setup.afc:
+    if afc:
         g = actuator.feedthrough(fid, fd, dt, u.dtype)
         H_eff = (friction.effective_mass_matrix(dyn_true.H, qvel, fd, dt) if fid.friction
                  else dyn_true.H)
         xdd_1 = mm(J, qacc) + kin.Jdot_qdot
-        c = afc_loop.filter_feedthrough(setup.filter, params.filter_fc, dt)
+        c = afc_loop.filter_feedthrough(kind, params.filter_fc, dt)
         delta = afc_loop.loop_correction(td_hat.H_w, params.Q, afc_loop.task_compliance(H_eff, J),
                                          c * alpha * g, xdd_1)
         u = u + delta
@@ -208,10 +209,10 @@ def _close_accel_loop(setup, plant, params, inst, fs, fs_act, fb, meas, u, tau_c
     if fid.accel_lag:
         fs = fs._replace(acc_lp=a_acc * fs.acc_lp + alpha * xdd)
     meas = meas._replace(xdd_meas=reading)
-    if setup.afc:  # the measured channel's filter run on the reading this step really gave
+    if afc:  # the measured channel's filter run on the reading this step really gave
         fm0 = law.select(first, filters.accel_filter_init(beta), state.filt_meas)
         filt_meas, xdd_meas_f = filters.accel_filter_step(
-            fm0, reading, params.filter_fc, params.psmf_R, dt, setup.filter)
+            fm0, reading, params.filter_fc, params.psmf_R, dt, kind)
         fb = fb._replace(filt_meas=filt_meas, xdd_meas_f=xdd_meas_f, u_afc=fb.u_afc + delta)
     return fb, u, tau_cmd, tau, tau_app, qacc, fs, meas
 

@@ -115,7 +115,8 @@ def add_format_argument(parser, default: str = "png") -> None:
 class Drawing:
     """Figures drawn in worker processes while the caller goes on: ``Drawing(jobs)`` starts
     ``fn(*args)`` for each ``(fn, args)`` of ``jobs`` (module-level functions with picklable
-    arguments) and :meth:`wait` returns their results in order. Drawing is single-threaded
+    arguments), :meth:`submit` adds more, and :meth:`wait` returns their results in order.
+    Drawing is single-threaded
     Python, so a gallery of tens of figures takes as many cores as there are to give; workers
     are started fresh (``spawn``: the parent runs XLA's threads, which a fork would copy in
     whatever state they were). With one core, or where processes cannot be started, the jobs
@@ -138,6 +139,16 @@ class Drawing:
             except (OSError, RuntimeError, NotImplementedError):
                 self._pool, self._futures = None, None
 
+    def submit(self, jobs) -> None:
+        """Start ``jobs`` too (after the ones before them)."""
+        jobs = list(jobs)
+        self._jobs += jobs
+        if self._futures is not None:
+            try:
+                self._futures += [self._pool.submit(fn, *args) for fn, args in jobs]
+            except RuntimeError:  # a broken pool: these are drawn at wait()
+                self._futures += [None] * len(jobs)
+
     def wait(self) -> list:
         """Every job's result, in order; re-raises the first job's error. Jobs whose worker
         could not run (a broken pool) are drawn here instead."""
@@ -149,7 +160,7 @@ class Drawing:
         try:
             for (fn, args), future in zip(self._jobs, self._futures):
                 try:
-                    out.append(future.result())
+                    out.append(fn(*args) if future is None else future.result())
                 except BrokenProcessPool:
                     out.append(fn(*args))
             return out

@@ -15,11 +15,13 @@ from .claims import (BOOTSTRAP, OVERSHOOT, POS_TRACKS, TRACKS, Claim, Test, boot
                      build_claims)
 from .command import main, register
 from .gallery import FIG17, FIG_TITLES, PANEL_LETTERS, plot_fig17
-from .run import QUICK_DURATION, QUICK_INSTANCES, Result, draw_instances, load_configs, run_all
+from .run import (QUICK_DPI, QUICK_DURATION, QUICK_INSTANCES, Result, draw_instances,
+                  load_configs, run_all)
 
 __all__ = [
     "BOOTSTRAP", "Claim", "FIG17", "FIG_TITLES", "OVERSHOOT", "PANEL_LETTERS", "POS_TRACKS",
-    "QUICK_DURATION", "QUICK_INSTANCES", "Result", "SUMMARY_METRICS", "TRACKS", "Test",
+    "QUICK_DPI", "QUICK_DURATION", "QUICK_INSTANCES", "Result", "SUMMARY_METRICS", "TRACKS",
+    "Test",
     "bootstrap_ci", "build_claims", "draw_instances", "load_configs", "main", "plot_fig17",
     "readings", "register", "run_all", "write_report",
 ]

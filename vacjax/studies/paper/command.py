@@ -56,23 +56,24 @@ def main(args) -> int:
         return _main_locked(args, n, n_record, out)
 
 
-def _gallery_jobs(out: pathlib.Path, results, cfgs, fmt, dpi: int) -> list:
-    """(function, arguments) of every figure of the gallery: the experiment-like reading in
-    ``out``, the figures whose idealised reading differs in ``out/idealised``, Fig. 17 of
-    both. Each job gets only the scenarios it draws."""
-    exp, ideal = results["experiment-like"], results["idealised"]
-    jobs = [(_plot_columns, ({k: exp[k] for k in names}, names, out / fig, FIG_TITLES[fig], fmt,
-                             dpi))
-            for fig, names in ps.FIGURES.items()]
+def _gallery_jobs(out: pathlib.Path, results, cfgs, fmt, dpi: int, reading: str) -> list:
+    """(function, arguments) of the gallery's figures of one reading: the experiment-like one
+    in ``out`` (every figure), the idealised one in ``out/idealised`` (the figures whose
+    idealised reading differs), each with its Fig. 17. Each job gets only the scenarios it
+    draws."""
+    res = results[reading]
+    fig17 = [s for _, s in FIG17]
+    if reading == "experiment-like":
+        return [(_plot_columns, ({k: res[k] for k in names}, names, out / fig, FIG_TITLES[fig],
+                                 fmt, dpi))
+                for fig, names in ps.FIGURES.items()] + [
+            (plot_fig17, ({k: res[k] for k in fig17}, out / "fig17", fmt, dpi))]
     ideal_names = set(readings.idealised_configs(cfgs))
     (out / "idealised").mkdir(exist_ok=True)
-    jobs += [(_plot_columns, ({k: ideal[k] for k in names}, names, out / "idealised" / fig,
-                              FIG_TITLES[fig] + " (idealised)", fmt, dpi))
-             for fig, names in ps.FIGURES.items() if ideal_names & set(names)]
-    fig17 = [s for _, s in FIG17]
-    jobs += [(plot_fig17, ({k: exp[k] for k in fig17}, out / "fig17", fmt, dpi)),
-             (plot_fig17, ({k: ideal[k] for k in fig17}, out / "idealised" / "fig17", fmt, dpi))]
-    return jobs
+    return [(_plot_columns, ({k: res[k] for k in names}, names, out / "idealised" / fig,
+                             FIG_TITLES[fig] + " (idealised)", fmt, dpi))
+            for fig, names in ps.FIGURES.items() if ideal_names & set(names)] + [
+        (plot_fig17, ({k: res[k] for k in fig17}, out / "idealised" / "fig17", fmt, dpi))]
 
 
 def _main_locked(args, n: int, n_record: int, out: pathlib.Path) -> int:
@@ -85,15 +86,23 @@ def _main_locked(args, n: int, n_record: int, out: pathlib.Path) -> int:
     out.mkdir(parents=True, exist_ok=True)
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     run = lambda *a, **kw: run_all(*a, **kw, progress=not args.no_progress)  # noqa: E731
-    results = readings.run_readings(run, cfgs, n, n_record, args.seed, args.quick, log)
+    # a quick run is a preview: its PNGs at screen resolution (a third of the time to draw)
+    dpi = QUICK_DPI if args.quick else figures.DPI
+    drawing = []  # the gallery is drawn in worker processes while the runs go on
+
+    def draw_shipped(shipped):
+        jobs = _gallery_jobs(out, {"experiment-like": shipped}, cfgs, args.format, dpi,
+                             "experiment-like")
+        drawing.append(figures.Drawing(jobs))
+
+    results = readings.run_readings(run, cfgs, n, n_record, args.seed, args.quick, log,
+                                    on_shipped=draw_shipped)
     np.savez_compressed(out / "metrics.npz", **{
         f"{rd}/{name}/{k}": v for rd, res_rd in results.items() for name, res in res_rd.items()
         for k, v in res.metrics.items()})
     t0 = time.perf_counter()
-    # the gallery is drawn in worker processes while the ablation runs
-    # a quick run is a preview: its PNGs at screen resolution (a third of the time to draw)
-    dpi = QUICK_DPI if args.quick else figures.DPI
-    drawing = figures.Drawing(_gallery_jobs(out, results, cfgs, args.format, dpi))
+    (drawing,) = drawing
+    drawing.submit(_gallery_jobs(out, results, cfgs, args.format, dpi, "idealised"))
     claims = {rd: build_claims(results[rd]) for rd in readings.READINGS}
     short = {rd: {c.id: c.verdict()[0] for c in claims[rd]} for rd in readings.READINGS}
     ablation = readings.ablate(run, build_claims, cfgs, results, short, n, n_record,

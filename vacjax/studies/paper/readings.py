@@ -67,11 +67,15 @@ def idealised_configs(cfgs: dict[str, config_lib.Config]) -> dict[str, config_li
     return out
 
 
-def run_readings(run_all: Callable, cfgs, n, n_record, seed, quick, log) -> dict[str, dict]:
-    """{reading: {scenario: Result}} (Figs. 1–8 shared)."""
+def run_readings(run_all: Callable, cfgs, n, n_record, seed, quick, log,
+                 on_shipped: Callable | None = None) -> dict[str, dict]:
+    """{reading: {scenario: Result}} (Figs. 1–8 shared); ``on_shipped(results)`` is called
+    with the shipped scenarios' results before the idealised reading runs."""
     ideal_cfgs = idealised_configs(cfgs)
     # the idealised reading's programs compile alongside the shipped ones
     shipped = run_all(cfgs, n, n_record, seed, quick, log=log, prepare_also=[ideal_cfgs])
+    if on_shipped is not None:
+        on_shipped(shipped)
     log(f"  idealised reading: {len(ideal_cfgs)} scenarios re-run ({', '.join(ideal_cfgs)})")
     ideal = run_all(ideal_cfgs, n, n_record, seed, quick, log=log)
     return {"idealised": {**shipped, **ideal}, "experiment-like": shipped}
