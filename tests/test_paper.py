@@ -157,3 +157,67 @@ def test_drawing_falls_back_to_the_caller_when_the_workers_break(tmp_path):
     paths = [tmp_path / "x", tmp_path / "y"]
     out = figures.Drawing([(_die_in_a_worker, (p,)) for p in paths], 2).wait()
     assert out == [p.with_suffix(".png") for p in paths] and all(p.exists() for p in out)
+
+
+# On a launch-bound device a program's scenarios record as one batch; on the CPU they record
+# one by one, because XLA:CPU compiles each batch size its own way: the two agree to float32
+# rounding carried over the horizon (seen ≤ 1.2e-5 of a largest value at 0.6 s; the metrics-only
+# batch is the same program either way, so the N instances' metrics are the same bits).
+BATCHED_RTOL = 1e-3
+BATCHED_ATOL_OF_MAX = 1e-4
+
+
+def test_recordings_batched_per_program_equal_one_by_one():
+    from conftest import assert_close_to_rounding
+
+    cfgs = paper.load_configs(["paper-fig9", "paper-fig12", "paper-fig13"], quick=True)
+    quiet = dict(log=lambda s: None, progress=False)
+    one = paper.run_all(cfgs, 4, 2, 0, False, together=False, **quiet)
+    both = paper.run_all(cfgs, 4, 2, 0, False, together=True, **quiet)
+    assert list(both) == list(one) == list(cfgs)
+    for name in cfgs:
+        for what in ("metrics", "sub_metrics", "traj"):
+            a, b = getattr(both[name], what), getattr(one[name], what)
+            assert set(a) == set(b)
+            for key in b:
+                assert a[key].shape == b[key].shape, (name, what, key)
+                assert_close_to_rounding(a[key], b[key], f"{name} {what} {key}",
+                                         rtol=BATCHED_RTOL, atol_of_max=BATCHED_ATOL_OF_MAX)
+        for key in both[name].metrics:
+            np.testing.assert_array_equal(both[name].metrics[key], one[name].metrics[key])
+
+
+@pytest.mark.parametrize("together", [False, True])
+def test_ablation_runs_each_factor_or_all_in_one_batch_with_the_same_verdicts(together):
+    import types
+
+    from vacjax.studies.paper import readings
+
+    cfgs = paper.load_configs(ps.ALL, quick=True)
+    calls = []
+
+    def run_all(c, n, n_record, seed, quick, log, prepare_also=()):
+        calls.append(list(c))
+        return {name: types.SimpleNamespace(cfg=cfg) for name, cfg in c.items()}
+
+    class Claim:  # holds only without the torque lag (its pole reverted to the identity)
+        id, figures, text = "C11", "13, 14", ""
+
+        def __init__(self, r):
+            self.r = r
+
+        def verdict(self):
+            lag = self.r["paper-fig13"].cfg["actuator.bandwidth_hz"]
+            return ("holds" if lag >= readings.IDENTITY_HZ else "opposite"), []
+
+    base = {name: types.SimpleNamespace(cfg=cfg) for name, cfg in cfgs.items()}
+    out = readings.ablate(lambda *a, **kw: run_all(*a, **kw), lambda r: [Claim(r)], cfgs,
+                          {"experiment-like": base}, {"idealised": {"C11": "holds"},
+                                                      "experiment-like": {"C11": "opposite"}},
+                          4, 2, 0, True, lambda s: None, together=together)
+    assert out["C11"]["deciding"] == ["torque lag (100 Hz)"]
+    assert out["C11"]["factors"]["joint friction"] == "opposite"
+    assert len(calls) == (1 if together else len(readings.ABLATIONS))
+    if together:  # each factor's scenarios under their own names, all in the one call
+        assert len(calls[0]) == 2 * len(readings.ABLATIONS)
+        assert {name.split("|")[0] for name in calls[0]} == {"paper-fig13", "paper-fig14"}

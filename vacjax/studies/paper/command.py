@@ -19,7 +19,7 @@ from . import readings
 from .claims import OVERSHOOT, POS_TRACKS, TRACKS, bootstrap_ci, build_claims
 from .gallery import FIG17, FIG_TITLES, _plot_columns, plot_fig17
 from .readings import SUMMARY_METRICS
-from .run import QUICK_DPI, QUICK_INSTANCES, load_configs, run_all
+from .run import QUICK_DPI, QUICK_INSTANCES, batch_recordings, load_configs, run_all
 
 
 def register(sub) -> None:
@@ -106,7 +106,7 @@ def _main_locked(args, n: int, n_record: int, out: pathlib.Path) -> int:
     claims = {rd: build_claims(results[rd]) for rd in readings.READINGS}
     short = {rd: {c.id: c.verdict()[0] for c in claims[rd]} for rd in readings.READINGS}
     ablation = readings.ablate(run, build_claims, cfgs, results, short, n, n_record,
-                               args.seed, args.quick, log)
+                               args.seed, args.quick, log, together=batch_recordings())
     drawing.wait()
     log(f"  ablation and figures {time.perf_counter() - t0:.1f} s")
     meta = dict(instances=n, recorded=n if args.quick else n_record, seed=args.seed,

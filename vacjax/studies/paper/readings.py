@@ -86,7 +86,7 @@ def _needs_ablation(verdicts: dict[str, dict[str, str]], cid: str) -> bool:
 
 
 def ablate(run_all: Callable, build_claims: Callable, cfgs, results, verdicts, n, n_record,
-           seed, quick, log) -> dict[str, dict[str, Any]]:
+           seed, quick, log, together: bool = False) -> dict[str, dict[str, Any]]:
     """{claim: {"factors": {factor: verdict with that factor reverted}, "deciding": [...]}} for
     the claims of the experiment-like figures that do not fully hold under some reading.
     Only the scenarios of those claims' figures are re-run, with the experiment-like runs'
@@ -102,11 +102,20 @@ def ablate(run_all: Callable, build_claims: Callable, cfgs, results, verdicts, n
     out = {cid: {"factors": {}, "deciding": []} for cid in todo}
     abl = {factor: {name: _revert(cfgs[name], over) for name in exp_names}
            for factor, over in ABLATIONS.items()}
+    runs = {}
+    if together:  # every factor's scenarios in one batch per program (a launch-bound device)
+        log(f"  ablation: {', '.join(abl)} each reverted to ideal")
+        every = run_all({f"{name}|{i}": cfg for i, a in enumerate(abl.values())
+                         for name, cfg in a.items()}, n, n_record, seed, quick, log=log)
+        runs = {factor: {name: every[f"{name}|{i}"] for name in a}
+                for i, (factor, a) in enumerate(abl.items())}
     for i, (factor, abl_cfgs) in enumerate(abl.items()):
-        log(f"  ablation: {factor} reverted to ideal")
-        later = list(abl.values())[1:] if i == 0 else []  # every factor's programs at once
-        r = {**results["experiment-like"],
-             **run_all(abl_cfgs, n, n_record, seed, quick, log=log, prepare_also=later)}
+        if factor not in runs:
+            log(f"  ablation: {factor} reverted to ideal")
+            later = list(abl.values())[1:] if i == 0 else []  # every factor's programs at once
+            runs[factor] = run_all(abl_cfgs, n, n_record, seed, quick, log=log,
+                                   prepare_also=later)
+        r = {**results["experiment-like"], **runs[factor]}
         for c in build_claims(r):
             if c.id in out:
                 v, _ = c.verdict()

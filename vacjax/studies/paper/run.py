@@ -102,7 +102,9 @@ class _Plan:
     groups: dict[types.Setup, list[str]]
     draws: dict[str, types.Instance]
     params: dict[str, types.Params]
-    recording: dict[str, tuple]  # name → (setup, Params, Instance)
+    # one recording batch per scenario, or per group where batched: names → (setup, P, I), each
+    # name's rows a block of 1 + k (its nominal instance, then its first k draws)
+    recording: dict[tuple[str, ...], tuple]
     metrics: dict[types.Setup, tuple | None]  # setup → (Params, Instance, devices, rows)
     k: int
 
@@ -113,7 +115,16 @@ class _Plan:
 _PLANNED: list[types.Setup] = []
 
 
-def _plan(cfgs, n: int, n_record: int, seed: int, quick: bool) -> _Plan:
+def batch_recordings() -> bool:
+    """Whether a group's recordings run as one batch: on a GPU, where a call of a few tens of
+    instances is launch-bound (a call costs its 8 000 steps' kernel launches whatever its
+    batch), not on a CPU, where a recording's bits would then depend on the group it ran in
+    (XLA:CPU compiles each batch size its own way)."""
+    return jax.default_backend() != "cpu"
+
+
+def _plan(cfgs, n: int, n_record: int, seed: int, quick: bool,
+          together: bool | None = None) -> _Plan:
     # scenarios that differ only in the law options share one program (those options traced)
     groups: dict[types.Setup, list[str]] = options.group(
         {name: _setup(cfg, 0) for name, cfg in cfgs.items()}, known=_PLANNED)
@@ -121,13 +132,19 @@ def _plan(cfgs, n: int, n_record: int, seed: int, quick: bool) -> _Plan:
     draws = {name: draw_instances(cfg, n, seed) for name, cfg in cfgs.items()}
     params = {name: assemble.params_from_config(cfg) for name, cfg in cfgs.items()}
     k = n if quick else n_record
+    together = batch_recordings() if together is None else together
     recording, metrics = {}, {}
     for setup, names in groups.items():
         rec_setup = dataclasses.replace(setup, record_every=1)
+        blocks = {}
         for name in names:
             nominal = assemble.repeat_rows(assemble.instance_from_config(cfgs[name]), 1)
             inst = assemble.concat_rows([nominal, jax.tree.map(lambda a: a[:k], draws[name])])
-            recording[name] = (rec_setup, assemble.repeat_rows(params[name], 1 + k), inst)
+            blocks[name] = (assemble.repeat_rows(params[name], 1 + k), inst)
+        for part in ([names] if together else [[name] for name in names]):
+            recording[tuple(part)] = (
+                rec_setup, assemble.concat_rows([blocks[name][0] for name in part]),
+                assemble.concat_rows([blocks[name][1] for name in part]))
         metrics[setup] = None
         if not quick and n > k:
             # every instance of every scenario of the group in one metrics-only call: one batch
@@ -176,15 +193,17 @@ def prepare(plans, quick: bool, progress: bool = True) -> None:
 
 
 def run_all(cfgs: dict[str, config_lib.Config], n: int, n_record: int, seed: int, quick: bool,
-            log=print, progress: bool = True, prepare_also=()) -> dict[str, Result]:
+            log=print, progress: bool = True, prepare_also=(),
+            together: bool | None = None) -> dict[str, Result]:
     """Run every scenario: metrics of ``n`` instances (batched per shared Setup) and trajectories
-    of the nominal instance plus ``n_record`` draws. The programs of the config sets
-    ``prepare_also`` are compiled alongside (for runs that follow)."""
-    plan = _plan(cfgs, n, n_record, seed, quick)
+    of the nominal instance plus ``n_record`` draws (batched per Setup too where ``together``;
+    default :func:`batch_recordings`). The programs of the config sets ``prepare_also`` are
+    compiled alongside (for runs that follow)."""
+    plan = _plan(cfgs, n, n_record, seed, quick, together)
     log(f"vacjax paper: {len(cfgs)} scenarios in {len(plan.groups)} compiled groups, "
         f"{n} instances each ({n_record} recorded) on {provenance.device()}")
     t0 = time.perf_counter()
-    others = [_plan(c, n, n_record, seed, quick) for c in prepare_also if c]
+    others = [_plan(c, n, n_record, seed, quick, together) for c in prepare_also if c]
     prepare([plan, *others], quick, progress)
     log(f"  programs ready in {time.perf_counter() - t0:.1f} s")
     opt_level = 0 if quick else None
@@ -197,12 +216,15 @@ def run_all(cfgs: dict[str, config_lib.Config], n: int, n_record: int, seed: int
         bar.set_postfix_str(", ".join(n.removeprefix("paper-") for n in names)[:40])
         t0 = time.perf_counter()
         recorded = {}
-        for name in names:
-            rec_setup, P, I = plan.recording[name]
+        for part, (rec_setup, P, I) in plan.recording.items():
+            if part[0] not in names:
+                continue
             fn = programs.get(_recording_key(rec_setup, P, I, opt_level))
-            m, traj = jax.block_until_ready(fn(P, I))
-            recorded[name] = ({key: np.asarray(v)[1:] for key, v in m.items()},
-                              {key: np.asarray(v) for key, v in traj.items()})
+            m, traj = jax.device_get(fn(P, I))
+            for j, name in enumerate(part):  # each scenario's block of 1 + k rows
+                rows = slice(j * (1 + k), (j + 1) * (1 + k))
+                recorded[name] = ({key: np.asarray(v)[rows][1:] for key, v in m.items()},
+                                  {key: np.asarray(v)[rows] for key, v in traj.items()})
         everything = None
         if plan.metrics[setup] is not None:
             P_all, I_all, devices, rows = plan.metrics[setup]
