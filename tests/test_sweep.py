@@ -193,6 +193,43 @@ def test_categorical_axis_selects_program_numeric_axes_share_one(tmp_path):
     assert all(s.noisy for s in plan.setups)  # std-0 noise cells run the noisy program
     text2 = BASE + '[axes]\n"sim.duration" = [0.2, 0.3]\n'
     assert len(sweep.make_plan(sweep.load_spec(_write(tmp_path, text2))).setups) == 2
+    # the law options traced: the bound axis shares one program too
+    traced = sweep.make_plan(sweep.load_spec(_write(tmp_path, text.replace(
+        "[sweep]\n", '[sweep]\ntrace_options = "on"\n'))))
+    assert len(traced.setups) == 1 and traced.setups[0].bound == "traced"
+    assert traced.setups[0].noisy
+
+
+def test_bad_trace_options_is_refused_naming_the_key(tmp_path):
+    text = BASE.replace("[sweep]\n", '[sweep]\ntrace_options = "yes"\n')
+    with pytest.raises(sweep.SweepError, match=r"sweep.trace_options = 'yes'.*auto"):
+        sweep.load_spec(_write(tmp_path, text))
+
+
+# A program with the law options traced computes every branch and selects per row; XLA fuses it
+# differently from one program per option, so rows agree to float32 rounding over the horizon
+# (seen ≤ 1.1e-5 relative on chatter_tv, 1e-7 on vel_rmse in 300 steps).
+TRACED_RTOL = 1e-4
+
+
+def test_traced_options_sweep_equals_one_program_per_option(tmp_path):
+    text = BASE + ('[axes]\nlayer = [\n'
+                   '  { label = "sat", "controller.switching" = "saturation" },\n'
+                   '  { label = "var", "controller.switching" = "variable" },\n]\n')
+    results = {}
+    for mode in ("off", "on"):
+        spec = sweep.load_spec(_write(tmp_path, text.replace(
+            "[sweep]\n", f'[sweep]\ntrace_options = "{mode}"\nmetrics = ["vel_rmse", '
+            f'"chatter_tv", "in_layer_frac"]\n')))
+        assert len(sweep.make_plan(spec).setups) == (1 if mode == "on" else 2)
+        store = tmp_path / f"{mode}.zarr"
+        sweep.run_sweep(spec, store, progress=False)
+        results[mode] = _load(store)
+    for m in ("vel_rmse", "chatter_tv", "in_layer_frac"):
+        np.testing.assert_allclose(results["on"][m].values, results["off"][m].values,
+                                   rtol=TRACED_RTOL, atol=1e-9, err_msg=m)
+    assert not np.array_equal(results["on"]["vel_rmse"].values[0],
+                              results["on"]["vel_rmse"].values[1]), "the layers differ"
 
 
 def test_dry_run_prints_plan_and_creates_nothing(tmp_path, capsys):

@@ -9,6 +9,8 @@ from typing import Sequence
 
 import numpy as np
 
+from vacjax.control import options
+
 from .layout import Layout
 from .memory import available_memory_mb, bytes_per_instance
 from .spec import Spec, SweepError, cell_configs
@@ -104,6 +106,16 @@ class Plan:
         return np.arange(j * self.chunk, min((j + 1) * self.chunk, self.spec.instances))
 
 
+def trace_options(spec: Spec) -> bool:
+    """Whether the sweep's cells that differ only in the law options share one program
+    (``[sweep] trace_options``; auto: on any backend but the CPU)."""
+    import jax
+
+    if spec.trace_options == "auto":
+        return jax.default_backend() != "cpu"
+    return spec.trace_options == "on"
+
+
 def make_plan(spec: Spec, chunk: int | None = None, memory_mb: float | None = None,
               n_devices: int | None = None, batch: int | None = None) -> Plan:
     """Cells → Setup groups → chunks, and how many chunks one device runs per call.
@@ -119,6 +131,7 @@ def make_plan(spec: Spec, chunk: int | None = None, memory_mb: float | None = No
     from vacjax.setup import randomize
 
     configs = cell_configs(spec)
+    trace = trace_options(spec)
     groups: dict = {}
     setups, group_of_cell = [], np.zeros(spec.n_cells, int)
     for cell, cfg in enumerate(configs):
@@ -126,10 +139,15 @@ def make_plan(spec: Spec, chunk: int | None = None, memory_mb: float | None = No
         s = dataclasses.replace(s, fidelity=randomize.fidelity_setup(cfg, spec.random))
         noisy = randomize.is_noisy(cfg, spec.random)
         key = dataclasses.replace(s, noisy=False)
+        if trace:  # cells that differ only in the law options: one program, options traced
+            key = options.shape_key(key)
         if key not in groups:
             groups[key] = len(setups)
             setups.append(s)
         g = groups[key]
+        if trace and setups[g] != s:
+            quiet = [dataclasses.replace(x, noisy=False) for x in (setups[g], s)]
+            setups[g] = dataclasses.replace(options.merged(quiet), noisy=setups[g].noisy)
         group_of_cell[cell] = g
         if noisy:  # std-0 noise adds exactly zero: one noisy program serves the group
             setups[g] = dataclasses.replace(setups[g], noisy=True)

@@ -31,6 +31,11 @@ SWEEP_FIELDS: dict[str, Field] = {
                    min=0),
     "metrics": Field("strs", (), "metrics stored (empty: all; diverged is always kept)",
                      choices=met.METRIC_NAMES + met.ROW_METRIC_NAMES),
+    "trace_options": Field(
+        "str", "auto", "cells that differ only in the law options (mode, surface, gain, bound, "
+        "switching, afc, filter) share one program, those options traced per row — on: "
+        "always, off: never, auto: on a GPU (fewer compiles, fuller batches; a CPU keeps "
+        "one program per option set and its bits)", choices=("auto", "on", "off")),
     "description": Field("str", "", "free text stored with the results"),
     "name": Field("str", None, "study name (default: the spec file's stem)", optional=True),
 }
@@ -69,6 +74,7 @@ class Spec:
     random: dict
     axes: tuple[Axis, ...]
     source: str = ""  # the TOML text it was read from (provenance)
+    trace_options: str = "auto"  # auto | on | off (SWEEP_FIELDS)
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -93,6 +99,8 @@ class Spec:
                  "overrides": [_plain(o) for o in a.overrides]}
                 for a in self.axes
             ],
+            # set explicitly only: "auto" follows the device, which the store records
+            **({"trace_options": self.trace_options} if self.trace_options != "auto" else {}),
         }
 
     def spec_hash(self) -> str:
@@ -117,7 +125,8 @@ class Spec:
         return cls(name=d["name"], description=description, scenario=d["scenario"],
                    instances=int(d["instances"]), seed=int(d["seed"]), chunk=chunk,
                    metrics=tuple(d["metrics"]), config=dict(d["config"]),
-                   random=dict(d["random"]), axes=axes, source=source)
+                   random=dict(d["random"]), axes=axes, source=source,
+                   trace_options=d.get("trace_options", "auto"))
 
 
 def _plain(v):
@@ -234,7 +243,7 @@ def parse_spec(tree: Mapping[str, Any], source: str = "", name: str = "sweep",
     spec = Spec(
         name=str(sw["name"] or name), description=sw["description"],
         scenario=scenario, instances=instances, seed=seed, chunk=chunk, metrics=metrics,
-        config=base, random=dist, axes=axes, source=source,
+        config=base, random=dist, axes=axes, source=source, trace_options=sw["trace_options"],
     )
     configs = cell_configs(spec)  # validates every cell's config and distribution now
     if not sw["metrics"]:  # all the metrics the cells define (no column that is NaN by design)
