@@ -1,14 +1,15 @@
 """The law's code-selecting options — ``mode``, ``surface``, ``gain``, ``bound``, ``switching``,
 ``afc`` and its ``filter`` — either static or traced.
 
-A static option (the Setup's field a Python string) traces only its own branch: the compiled
-step is the one written for that choice. A **traced** option (the field set to :data:`TRACED`)
-computes every branch and selects per row by the code in ``Params.law_options``, so scenarios
-that differ only in these options — the paper's Figs. 1–3, Figs. 5–8, Figs. 9–18 — run in one
-compiled program (each row its own choice). Every branch is a handful of element-wise
-operations (AFC: two filter chains and a matrix-vector product), and a select returns exactly
-the chosen branch's value. AFC and its filter stay static where the accelerometer is read
-``exact``: that loop is solved in the step for the chosen filter (an affine one) alone.
+A static option (the Setup's field a plain value: a string, or a bool for ``afc``) traces only
+its own branch: the compiled step is the one written for that choice. A **traced** option (the
+field set to :data:`TRACED`) computes every branch and selects per row by the code in
+``Params.law_options``, so scenarios that differ only in these options — the paper's Figs. 1–3,
+Figs. 5–8, Figs. 9–18 — run in one compiled program (each row its own choice). Every branch is a
+handful of element-wise operations (AFC: two filter chains and a matrix-vector product), and a
+select returns exactly the chosen branch's value. AFC and its filter stay static where the
+accelerometer is read ``exact``: that loop is solved in the step for the chosen filter (an
+affine one) alone.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import jax.numpy as jnp
 
 TRACED = "traced"
 
-CHOICES: dict[str, tuple[str, ...]] = {
+CHOICES: dict[str, tuple] = {
     "mode": ("leading", "following"),
     "surface": ("conventional", "velocity", "proposed"),
     "gain": ("constant", "reachability"),
