@@ -17,6 +17,14 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 AXIS = "instances"
 
 
+def launch_bound() -> bool:
+    """Whether the backend pays per call rather than per instance at a study's small batches
+    (any accelerator: its 8 000-step calls cost their kernel launches whatever the batch), so
+    studies batch more per call there; the CPU keeps its one-by-one layout and its bits
+    (XLA:CPU compiles each batch size and program its own way)."""
+    return jax.default_backend() != "cpu"
+
+
 def instance_mesh(devices=None) -> Mesh:
     devices = jax.local_devices() if devices is None else devices
     return Mesh(np.asarray(devices), (AXIS,))

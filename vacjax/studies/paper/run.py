@@ -116,11 +116,9 @@ _PLANNED: list[types.Setup] = []
 
 
 def batch_recordings() -> bool:
-    """Whether a group's recordings run as one batch: on a GPU, where a call of a few tens of
-    instances is launch-bound (a call costs its 8 000 steps' kernel launches whatever its
-    batch), not on a CPU, where a recording's bits would then depend on the group it ran in
-    (XLA:CPU compiles each batch size its own way)."""
-    return jax.default_backend() != "cpu"
+    """Whether a group's recordings run as one batch (:func:`sharding.launch_bound`): a
+    recording's bits would otherwise depend on the group it ran in."""
+    return sharding.launch_bound()
 
 
 def _plan(cfgs, n: int, n_record: int, seed: int, quick: bool,

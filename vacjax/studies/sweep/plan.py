@@ -108,11 +108,11 @@ class Plan:
 
 def trace_options(spec: Spec) -> bool:
     """Whether the sweep's cells that differ only in the law options share one program
-    (``[sweep] trace_options``; auto: on any backend but the CPU)."""
-    import jax
+    (``[sweep] trace_options``; auto: where the backend is launch-bound, not on the CPU)."""
+    from vacjax.studies import sharding
 
     if spec.trace_options == "auto":
-        return jax.default_backend() != "cpu"
+        return sharding.launch_bound()
     return spec.trace_options == "on"
 
 
