@@ -79,3 +79,28 @@ def test_every_module_imports_first():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           cwd=ROOT.parent)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_package_and_gallery_import_without_jax():
+    # the processes that draw the paper's gallery unpickle Results and Configs: they must start
+    # without JAX or MJX (seconds each on a laptop), and `import vacjax` stays light
+    code = ("import sys, vacjax, vacjax.studies.paper.gallery, vacjax.studies.paper.result, "
+            "vacjax.setup.config\n"
+            "heavy = sorted(m for m in ('jax', 'jaxlib', 'mujoco.mjx') if m in sys.modules)\n"
+            "print(heavy)\n"
+            "sys.exit(1 if heavy else 0)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=ROOT.parent)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_lazy_public_api_resolves():
+    code = ("import vacjax\n"
+            "assert vacjax.load_config('paper-fig9')['sim.model'] == 'gen3_planar3'\n"
+            "assert callable(vacjax.simulate_batch) and callable(vacjax.step)\n"
+            "assert set(vacjax.__all__) <= set(dir(vacjax))\n"
+            "try:\n    vacjax.nope\nexcept AttributeError as e:\n    assert 'nope' in str(e)\n"
+            "else:\n    raise SystemExit('no AttributeError')\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=ROOT.parent)
+    assert proc.returncode == 0, proc.stdout + proc.stderr

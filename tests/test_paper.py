@@ -83,6 +83,16 @@ def test_bad_instances_fail_before_any_work(tmp_path):
     assert not out.exists()
 
 
+def test_instances_beyond_memory_refused_before_any_work(tmp_path, capsys):
+    # sized for the largest call: a group's scenarios run as one batch on its merged program
+    out = tmp_path / "never"
+    assert cli.main(["--no-cache", "paper", "--out", str(out), "--instances", "1000000000"]) == 2
+    err = capsys.readouterr().err
+    assert "--instances = 1000000000" in err and "MB of working memory" in err
+    assert "instances in one call" in err
+    assert not out.exists()
+
+
 @pytest.mark.slow
 def test_quick_run_writes_gallery_and_all_claims(tmp_path):
     out = tmp_path / "paper"

@@ -39,6 +39,32 @@ def test_compiled_batch_draw_equals_per_key_draws(scenario, dist):
     _assert_same(randomize.draw_batch(cfg, dist, keys), _eager(cfg, dist, keys))
 
 
+@pytest.mark.parametrize("scenario", ["paper-fig1e", "paper-fig9"])
+def test_draw_compiled_at_o1_has_the_default_levels_bits(scenario):
+    # draws compile at LLVM O1 for speed (DRAW_COMPILER_OPTIONS): the instances, and so every
+    # committed result drawn from them, must be those of the default optimisation level
+    from vacjax.setup.scenarios import paper as ps
+
+    cfg = config.load(scenario)
+    dist = ps.distribution(scenario)
+    keys = randomize.cell_keys(0, 0, np.arange(16))
+    d, ctx = randomize.validate(dist, cfg), randomize.context(cfg)
+    default = jax.jit(jax.vmap(lambda base, s, k: randomize._draw(ctx, d, k, base, s),
+                               in_axes=(None, None, 0)))
+    args = (randomize.nominal(cfg), np.asarray(cfg["plant.mass_error_scale"], np.float32), keys)
+    _assert_same(randomize.draw_batch(cfg, dist, keys), default(*args))
+
+
+def test_prepared_draws_are_reused():
+    cfgs = [config.load(s) for s in ("paper-fig1e", "paper-fig5-constant")]
+    keys = randomize.cell_keys(0, 0, np.arange(3))
+    randomize.prepare_draws([(c, DIST) for c in cfgs], keys)
+    before = programs._CACHE.copy()
+    for c in cfgs:
+        randomize.draw_batch(c, DIST, keys)
+    assert programs._CACHE.keys() == before.keys()
+
+
 def test_configs_differing_in_gains_share_one_draw_program_and_others_do_not():
     cfg = config.load("paper-fig8-leading")
     keys = randomize.cell_keys(0, 0, np.arange(4))

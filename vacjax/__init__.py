@@ -8,9 +8,6 @@ Quickstart::
     metrics, trajectory = vacjax.simulate_batch(setup, params, instance)
 """
 
-import contextlib as _contextlib
-import io as _io
-
 from vacjax import xla_flags as _xla_flags
 
 # XLA:CPU's fusion emitters make vacjax's 7-DoF programs thousands of times slower; the flag that
@@ -18,24 +15,41 @@ from vacjax import xla_flags as _xla_flags
 # for when it is and is not added).
 _xla_flags.apply()
 
-# mujoco.mjx prints "Failed to import warp" on stdout when its optional GPU backend is absent;
-# keep the CLI's output clean.
-with _contextlib.redirect_stdout(_io.StringIO()):
-    from mujoco import mjx as _mjx  # noqa: F401
-
 __version__ = "0.1.0"
 
-from vacjax.setup.config import Config, ConfigError, load as load_config  # noqa: E402
-from vacjax.setup.assemble import from_config  # noqa: E402
-from vacjax.types import Instance, Params, Setup  # noqa: E402
-from vacjax.sim.rollout import all_batched, batch_axes  # noqa: E402
-from vacjax.sim.rollout import rollout as simulate_batch, run  # noqa: E402
-from vacjax.sim.metrics import METRIC_NAMES  # noqa: E402
-from vacjax.api import init, step  # noqa: E402
-from vacjax.provenance import enable_compilation_cache  # noqa: E402
+# The public API resolves on first use: ``import vacjax`` stays light (no JAX, no MJX), so a
+# worker process that only draws figures or reads results starts in a fraction of a second.
+_API = {
+    "Config": ("vacjax.setup.config", "Config"),
+    "ConfigError": ("vacjax.setup.config", "ConfigError"),
+    "load_config": ("vacjax.setup.config", "load"),
+    "from_config": ("vacjax.setup.assemble", "from_config"),
+    "Instance": ("vacjax.types", "Instance"),
+    "Params": ("vacjax.types", "Params"),
+    "Setup": ("vacjax.types", "Setup"),
+    "all_batched": ("vacjax.sim.rollout", "all_batched"),
+    "batch_axes": ("vacjax.sim.rollout", "batch_axes"),
+    "simulate_batch": ("vacjax.sim.rollout", "rollout"),
+    "run": ("vacjax.sim.rollout", "run"),
+    "METRIC_NAMES": ("vacjax.sim.metrics", "METRIC_NAMES"),
+    "init": ("vacjax.api", "init"),
+    "step": ("vacjax.api", "step"),
+    "enable_compilation_cache": ("vacjax.provenance", "enable_compilation_cache"),
+}
 
-__all__ = [
-    "Config", "ConfigError", "load_config", "from_config", "Instance", "Params", "Setup",
-    "all_batched", "batch_axes", "simulate_batch", "run", "METRIC_NAMES",
-    "init", "step", "enable_compilation_cache",
-]
+__all__ = list(_API)
+
+
+def __getattr__(name: str):
+    if name not in _API:
+        raise AttributeError(f"module 'vacjax' has no attribute {name!r}")
+    import importlib
+
+    module, attr = _API[name]
+    value = getattr(importlib.import_module(module), attr)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_API))

@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import vacjax  # noqa: F401  (silences mujoco.mjx's optional-backend message)
+    import vacjax  # noqa: F401  (its XLA flags, before any backend starts)
     from vacjax import provenance, xla_flags
     from vacjax.setup.config import ConfigError
 

@@ -24,11 +24,18 @@ import dataclasses
 import functools
 from typing import NamedTuple
 
+import contextlib
+import io
+
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+# mujoco.mjx prints "Failed to import warp" on stdout when its optional GPU backend is absent;
+# keep the CLI's output (and a user's piped results) clean.
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx
 
 from vacjax.plant import chain as chain_lib
 from vacjax.plant import linalg

@@ -357,23 +357,44 @@ def is_noisy(cfg: Config, dist: Mapping[str, Any]) -> bool:
     return cfg_noise or dist_noise
 
 
-def draw_batch(cfg: Config, dist: Mapping[str, Any], keys: jax.Array) -> Instance:
-    """A batch of instances, one per key (``keys``: a typed key array of shape (B,)). One
-    compiled draw per (:class:`DrawContext`, distribution): a sweep's cells reuse it."""
+# A draw is a few thousand scalar operations run once per batch: LLVM's O1 compiles it in half the
+# time of the default level with the same bits (tests/test_randomize.py checks it; O0 does not
+# keep them, XLA's own rewrites change the rounding).
+DRAW_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
+
+
+def _draw_program(cfg: Config, dist: Mapping[str, Any], keys: jax.Array):
+    """The compiled batch draw of ``cfg``'s :class:`DrawContext` and ``dist`` and its arguments,
+    kept for the life of the process."""
     from vacjax import compile_progress
 
     d = validate(dist, cfg)
     ctx = context(cfg)
-    fn = programs.cached(
-        ("draw", ctx, repr(sorted(d.items()))),
-        lambda: jax.jit(jax.vmap(lambda base, s, k: _draw(ctx, d, k, base, s),
-                                 in_axes=(None, None, 0))),
-    )
+    key = ("draw", ctx, repr(sorted(d.items())))
+    fn = programs.cached(key, lambda: jax.jit(jax.vmap(
+        lambda base, s, k: _draw(ctx, d, k, base, s), in_axes=(None, None, 0))))
     # the exponent is traced: a sweep over it shares the program (and no pow → sqrt rewrite)
     args = (nominal(cfg), np.asarray(cfg["plant.mass_error_scale"], np.float32), keys)
-    fn = compile_progress.compile_program(fn, *args, what="instance draws", quiet=True,
-                                          key=("draw", ctx, repr(sorted(d.items()))))
+    return compile_progress.compile_program(fn, *args, what="instance draws", quiet=True,
+                                            key=key, compiler_options=DRAW_COMPILER_OPTIONS), args
+
+
+def draw_batch(cfg: Config, dist: Mapping[str, Any], keys: jax.Array) -> Instance:
+    """A batch of instances, one per key (``keys``: a typed key array of shape (B,)). One
+    compiled draw per (:class:`DrawContext`, distribution): a sweep's cells reuse it."""
+    fn, args = _draw_program(cfg, dist, keys)
     return fn(*args)
+
+
+def prepare_draws(items, keys: jax.Array) -> None:
+    """Compile the batch draws of ``items`` (``(cfg, dist)`` pairs) for ``keys``' shape, two at a
+    time: each worker's XLA compile runs while the other traces. Later :func:`draw_batch` calls
+    with keys of that shape reuse them."""
+    import concurrent.futures
+
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        for future in [pool.submit(_draw_program, cfg, dist, keys) for cfg, dist in items]:
+            future.result()
 
 
 def cell_keys(seed: int, cell: int, indices: np.ndarray) -> jax.Array:

@@ -102,9 +102,9 @@ def physics_fn(model: str, steps: int, devices: int = 0):
     ``mjx.step`` calls with per-instance masses; ``devices`` > 0 shards the batch over that
     many local devices, as (b) does."""
     import jax
-    from mujoco import mjx
 
-    from vacjax.plant import dynamics as plant_lib
+    from vacjax.plant import dynamics as plant_lib  # first: it silences mjx's import message
+    from mujoco import mjx
 
     p = plant_lib.load_plant(model)
     mx = p.mjx_model

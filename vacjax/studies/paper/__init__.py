@@ -9,19 +9,38 @@ ablation and REPORT.md), ``command`` (the ``vacjax paper`` command).
 
 from __future__ import annotations
 
-from . import readings
-from .readings import SUMMARY_METRICS, write_report
-from .claims import (BOOTSTRAP, OVERSHOOT, POS_TRACKS, TRACKS, Claim, Test, bootstrap_ci,
-                     build_claims)
-from .command import main, register
-from .gallery import FIG17, FIG_TITLES, PANEL_LETTERS, plot_fig17
-from .run import (QUICK_DPI, QUICK_DURATION, QUICK_INSTANCES, Result, draw_instances,
-                  load_configs, run_all)
+# Names resolve on first use, so the processes that draw the gallery (which import ``gallery``
+# and ``result`` only) start without JAX.
+_API = {
+    "readings": ("readings", None),
+    "SUMMARY_METRICS": ("readings", "SUMMARY_METRICS"),
+    "write_report": ("readings", "write_report"),
+    **{name: ("claims", name) for name in (
+        "BOOTSTRAP", "OVERSHOOT", "POS_TRACKS", "TRACKS", "Claim", "Test", "bootstrap_ci",
+        "build_claims")},
+    "main": ("command", "main"),
+    "register": ("command", "register"),
+    **{name: ("gallery", name) for name in ("FIG17", "FIG_TITLES", "PANEL_LETTERS",
+                                            "plot_fig17")},
+    "Result": ("result", "Result"),
+    **{name: ("run", name) for name in ("QUICK_DPI", "QUICK_DURATION", "QUICK_INSTANCES",
+                                        "draw_instances", "load_configs", "run_all")},
+}
 
-__all__ = [
-    "BOOTSTRAP", "Claim", "FIG17", "FIG_TITLES", "OVERSHOOT", "PANEL_LETTERS", "POS_TRACKS",
-    "QUICK_DPI", "QUICK_DURATION", "QUICK_INSTANCES", "Result", "SUMMARY_METRICS", "TRACKS",
-    "Test",
-    "bootstrap_ci", "build_claims", "draw_instances", "load_configs", "main", "plot_fig17",
-    "readings", "register", "run_all", "write_report",
-]
+__all__ = sorted(_API)
+
+
+def __getattr__(name: str):
+    if name not in _API:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    module, attr = _API[name]
+    mod = importlib.import_module(f"{__name__}.{module}")
+    value = mod if attr is None else getattr(mod, attr)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_API))

@@ -15,7 +15,7 @@ from vacjax.studies import stats
 from vacjax.sim import metrics as met
 from vacjax.sim.metrics import UNITS
 
-from .run import Result
+from .result import Result
 
 
 BOOTSTRAP = 2000
@@ -114,14 +114,6 @@ def _envelope_active(res: Result) -> np.ndarray:
     K_c, gamma = cfg["admittance.K_c"][i], cfg["admittance.gamma"][i]
     target = K_c + gamma * np.abs(res.traj["f_meas"][1:, :, i])
     return np.mean(res.traj["K_d"][1:, :, i] < 0.99 * target, axis=1)
-
-
-def _abs_vel_error(res: Result) -> np.ndarray:
-    """Pooled ‖ẋ − ẋ_c‖ samples (translational axes, after the transient) of the recorded draws."""
-    trans = np.array(res.cfg.spec.translational)
-    e = res.traj["xdot"][1:, :, trans] - res.traj["xdot_c"][1:, :, trans]
-    skip = int(round(res.cfg["metrics.transient"] / res.cfg["sim.dt"]))
-    return np.linalg.norm(e[:, skip:], axis=-1).ravel()
 
 
 def _unless_diverged(r: dict[str, Result], name: str, values: np.ndarray) -> np.ndarray:

@@ -19,7 +19,8 @@ from . import readings
 from .claims import OVERSHOOT, POS_TRACKS, TRACKS, bootstrap_ci, build_claims
 from .gallery import FIG17, FIG_TITLES, _plot_columns, plot_fig17
 from .readings import SUMMARY_METRICS
-from .run import QUICK_DPI, QUICK_INSTANCES, batch_recordings, load_configs, run_all
+from .run import (QUICK_DPI, QUICK_INSTANCES, batch_recordings, check_memory, load_configs,
+                  run_all)
 
 
 def register(sub) -> None:
@@ -77,12 +78,11 @@ def _gallery_jobs(out: pathlib.Path, results, cfgs, fmt, dpi: int, reading: str)
 
 
 def _main_locked(args, n: int, n_record: int, out: pathlib.Path) -> int:
-    from vacjax.studies import figures, sweep
+    from vacjax.studies import figures
 
     t_start = time.perf_counter()
     cfgs = load_configs(ps.ALL, args.quick)  # every config error before any work
-    for cfg in cfgs.values():
-        sweep.check_batch_memory("--instances", n, cfg)
+    check_memory(cfgs, n)
     out.mkdir(parents=True, exist_ok=True)
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     run = lambda *a, **kw: run_all(*a, **kw, progress=not args.no_progress)  # noqa: E731

@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .claims import _abs_vel_error
-from .run import Result
+from .result import Result, abs_vel_error
 
 
 PANEL_LETTERS = "abcdefgh"
@@ -128,7 +127,7 @@ def plot_fig17(results: dict[str, Result], path, fmt: str = "png", dpi: int | No
 
 def _draw_fig17(figures, fig, ax, results, path, fmt, dpi):
     labels = [lab for lab, _ in FIG17]
-    pooled = [_abs_vel_error(results[s]) * 1e3 for _, s in FIG17]
+    pooled = [abs_vel_error(results[s]) * 1e3 for _, s in FIG17]
     ax[0].boxplot(pooled, showfliers=True, flierprops=dict(markersize=1, alpha=0.2),
                   whis=1.5)
     ax[0].set_xticks([1, 2, 3], labels)

@@ -22,22 +22,12 @@ from vacjax.sim import programs, rollout
 from vacjax.setup.scenarios import paper as ps
 from vacjax.studies import sharding
 
+from .result import Result
+
 
 QUICK_DURATION = {"planar2": 0.6, "gen3_planar3": 0.6}  # s
 QUICK_INSTANCES = 8
 QUICK_DPI = 100  # PNG resolution of a quick run's gallery
-
-
-@dataclasses.dataclass
-class Result:
-    """One scenario's outcome. ``metrics``: name → (N,) per-instance values; ``traj``: record key
-    → (1 + n_sub, T, ...) with index 0 the nominal instance; ``sub_metrics`` like ``metrics`` for
-    the recorded instances."""
-
-    cfg: config_lib.Config
-    metrics: dict[str, np.ndarray]
-    traj: dict[str, np.ndarray]
-    sub_metrics: dict[str, np.ndarray]
 
 
 def load_configs(names, quick: bool) -> dict[str, config_lib.Config]:
@@ -54,11 +44,13 @@ def draw_instances(cfg: config_lib.Config, n: int, seed: int) -> types.Instance:
     """N randomised instances of a paper scenario (same keys for every scenario, so comparisons
     between scenarios are paired). The controller keeps the configured believed masses while the
     true masses are jittered: the model is fixed, the world varies."""
-    dist = ps.distribution(cfg.scenario)
-    keys = randomize.cell_keys(seed, 0, np.arange(n))
-    inst = randomize.draw_batch(cfg, dist, keys)
+    inst = randomize.draw_batch(cfg, ps.distribution(cfg.scenario), _keys(n, seed))
     nominal = assemble.instance_from_config(cfg)
     return inst.replace(model_scale=jnp.broadcast_to(nominal.model_scale, inst.model_scale.shape))
+
+
+def _keys(n: int, seed: int) -> jax.Array:
+    return randomize.cell_keys(seed, 0, np.arange(n))
 
 
 def _setup(cfg, record_every):
@@ -94,6 +86,17 @@ def _metrics_program(setup, P_all, I_all, devices, rows):
         what=f"closed loop for {compile_progress.describe_batch(rows, setup)}{on}")
 
 
+def check_memory(cfgs: dict[str, config_lib.Config], n: int) -> None:
+    """Refuse ``--instances n`` where a call of some program would not fit this machine: each
+    group's instances run as one batch (:func:`_plan`), on the program with its options traced."""
+    from vacjax.studies import sweep
+
+    groups = options.group({name: _setup(cfg, 0) for name, cfg in cfgs.items()})
+    for setup, names in groups.items():
+        sweep.check_batch_memory("--instances", n, cfgs[names[0]], setup=setup,
+                                 rows=len(names) * (n + 1))
+
+
 @dataclasses.dataclass
 class _Plan:
     """The batches of one :func:`run_all`: scenarios grouped by program, each scenario's draws,
@@ -127,6 +130,8 @@ def _plan(cfgs, n: int, n_record: int, seed: int, quick: bool,
     groups: dict[types.Setup, list[str]] = options.group(
         {name: _setup(cfg, 0) for name, cfg in cfgs.items()}, known=_PLANNED)
     _PLANNED.extend(s for s in groups if s not in _PLANNED)
+    randomize.prepare_draws([(cfg, ps.distribution(cfg.scenario)) for cfg in cfgs.values()],
+                            _keys(n, seed))
     draws = {name: draw_instances(cfg, n, seed) for name, cfg in cfgs.items()}
     params = {name: assemble.params_from_config(cfg) for name, cfg in cfgs.items()}
     k = n if quick else n_record
