@@ -81,6 +81,12 @@ def test_configs_differing_in_gains_share_one_draw_program_and_others_do_not():
     np.testing.assert_allclose(got.model_scale, _eager(scaled, DIST, keys).model_scale,
                                rtol=ROUNDING)
     assert not np.allclose(got.model_scale, randomize.draw_batch(cfg, DIST, keys).model_scale)
+    # another tabulated force profile is an argument too: the same program, its own table
+    gripped = config.load("paper-fig8-following")
+    assert gripped["force.profile"] != cfg["force.profile"]
+    _assert_same(randomize.draw_batch(gripped, DIST, keys), _eager(gripped, DIST, keys),
+                 rtol=ROUNDING)  # its time warp fuses differently from the per-op one
+    assert _draw_programs() == n
     # a key the draw reads (the horizon of the random family) makes a new program
     longer = cfg.replace(**{"sim.duration": 2 * cfg["sim.duration"]})
     dist = {"force": "random"}

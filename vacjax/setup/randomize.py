@@ -236,8 +236,9 @@ class DrawContext(NamedTuple):
     """What a draw reads of its config: hashable, so every config with the same context (cells
     that differ in gains, say) shares one compiled batch draw (:func:`draw_batch`)."""
 
-    profile: str  # force.profile
-    random_profile: tuple | None  # force.params (with its axes) of a 'random' profile, sorted
+    # force.params (with its axes) of a 'random' force.profile, sorted; None for any other
+    # profile, whose table is an argument of the draw (configs that differ in it share one)
+    random_profile: tuple | None
     duration: float  # s
     dt: float  # s
     axes: tuple  # force axes of the random family
@@ -256,7 +257,7 @@ def context(cfg: Config) -> DrawContext:
         p = dict(cfg["force.params"])
         p.setdefault("axes", axes)
         random_profile = tuple(sorted((k, _frozen(v)) for k, v in p.items()))
-    return DrawContext(cfg["force.profile"], random_profile, float(cfg["sim.duration"]),
+    return DrawContext(random_profile, float(cfg["sim.duration"]),
                        float(cfg["sim.dt"]), axes, tuple(bool(t) for t in facts(cfg).translational))
 
 
@@ -295,7 +296,7 @@ def _draw(ctx: DrawContext, d: Mapping[str, Any], key: jax.Array, base: Nominal,
 
     profile = inst.profile
     n_axes = inst.ft_noise_std.shape[0]
-    if ctx.profile == "random":  # the config's own random profile is drawn per key
+    if ctx.random_profile is not None:  # the config's own random profile is drawn per key
         profile = jax.tree.map(
             lambda a: jnp.asarray(a, dtype),
             forces.random_profile(key, n_axes, duration=ctx.duration, **dict(ctx.random_profile)),
