@@ -38,7 +38,9 @@ def get(key: Hashable) -> Any:
 
 def clear() -> None:
     """Forget every compiled program (tests; a changed x64 flag retraces anyway)."""
-    _CACHE.clear()
+    with _LOCK:
+        _CACHE.clear()
+        _BUILDING.clear()
 
 
 class AxesKey:
