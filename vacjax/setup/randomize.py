@@ -359,8 +359,8 @@ def is_noisy(cfg: Config, dist: Mapping[str, Any]) -> bool:
 
 
 # A draw is a few thousand scalar operations run once per batch: LLVM's O1 compiles it in half the
-# time of the default level with the same bits (tests/test_randomize.py checks it; O0 does not
-# keep them, XLA's own rewrites change the rounding).
+# time of the default level with the same bits on the CPU (tests/test_randomize.py checks it;
+# O0 does not keep them).
 DRAW_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
 
 
