@@ -61,6 +61,13 @@ def test_import_graph_is_acyclic():
             visit(m, [m])
 
 
+def _run_fresh(code: str) -> None:
+    """Run ``code`` in a fresh interpreter; fail with its output unless it exits 0."""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=ROOT.parent)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
 def test_every_module_imports_first():
     code = (
         "import importlib, sys\n"
@@ -76,9 +83,7 @@ def test_every_module_imports_first():
         "print('\\n'.join(bad))\n"
         "sys.exit(1 if bad else 0)\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          cwd=ROOT.parent)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    _run_fresh(code)
 
 
 def test_package_and_gallery_import_without_jax():
@@ -89,9 +94,7 @@ def test_package_and_gallery_import_without_jax():
             "heavy = sorted(m for m in ('jax', 'jaxlib', 'mujoco.mjx') if m in sys.modules)\n"
             "print(heavy)\n"
             "sys.exit(1 if heavy else 0)\n")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          cwd=ROOT.parent)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    _run_fresh(code)
 
 
 def test_lazy_public_api_resolves():
@@ -101,6 +104,4 @@ def test_lazy_public_api_resolves():
             "assert set(vacjax.__all__) <= set(dir(vacjax))\n"
             "try:\n    vacjax.nope\nexcept AttributeError as e:\n    assert 'nope' in str(e)\n"
             "else:\n    raise SystemExit('no AttributeError')\n")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          cwd=ROOT.parent)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    _run_fresh(code)
