@@ -212,3 +212,16 @@ def test_tune_summary_rounds_and_warns_on_small_samples():
     ev = {"metrics": {g: {"vel_rmse": stat(big), "chatter_tv": stat(big)} for g in
                       ("paper", "tuned")}}
     assert not any(line.startswith("warning") for line in tune.heldout_summary(ev))
+
+
+def test_readme_quickstart_runs():
+    # the README's first code block, as a user pastes it, on a short horizon and a small batch
+    text = (ROOT / "README.md").read_text()
+    block = text.split("## Quickstart", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    assert '"sim.duration": 4.0' in block and "np.arange(1024)" in block
+    code = block.replace('"sim.duration": 4.0', '"sim.duration": 0.05').replace(
+        "np.arange(1024)", "np.arange(4)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=ROOT)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "(5, 3)" in proc.stdout  # traj["xdot"]: 50 steps recorded every 10th, 3 task rows

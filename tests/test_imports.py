@@ -102,6 +102,10 @@ def test_lazy_public_api_resolves():
             "assert vacjax.load_config('paper-fig9')['sim.model'] == 'gen3_planar3'\n"
             "assert callable(vacjax.simulate_batch) and callable(vacjax.step)\n"
             "assert set(vacjax.__all__) <= set(dir(vacjax))\n"
+            "assert callable(vacjax.plant.models.model_path)  # submodules resolve too\n"
+
+            "from vacjax.studies import paper\n"
+            "assert callable(paper.claims.build_claims) and paper.QUICK_INSTANCES > 0\n"
             "try:\n    vacjax.nope\nexcept AttributeError as e:\n    assert 'nope' in str(e)\n"
             "else:\n    raise SystemExit('no AttributeError')\n")
     _run_fresh(code)

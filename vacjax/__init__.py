@@ -41,12 +41,18 @@ __all__ = list(_API)
 
 
 def __getattr__(name: str):
-    if name not in _API:
-        raise AttributeError(f"module 'vacjax' has no attribute {name!r}")
     import importlib
+    import importlib.util
 
-    module, attr = _API[name]
-    value = getattr(importlib.import_module(module), attr)
+    if name in _API:
+        module, attr = _API[name]
+        value = getattr(importlib.import_module(module), attr)
+    elif not name.startswith("_") and importlib.util.find_spec(f"{__name__}.{name}"):
+        # a subpackage or module (vacjax.plant, vacjax.cli, …); its own submodules are imported
+        # as usual (import vacjax.sim.rollout), not as a side effect of `import vacjax`
+        value = importlib.import_module(f"{__name__}.{name}")
+    else:
+        raise AttributeError(f"module 'vacjax' has no attribute {name!r}")
     globals()[name] = value
     return value
 

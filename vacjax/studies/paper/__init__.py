@@ -31,13 +31,17 @@ __all__ = sorted(_API)
 
 
 def __getattr__(name: str):
-    if name not in _API:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     import importlib
+    import importlib.util
 
-    module, attr = _API[name]
-    mod = importlib.import_module(f"{__name__}.{module}")
-    value = mod if attr is None else getattr(mod, attr)
+    if name in _API:
+        module, attr = _API[name]
+        mod = importlib.import_module(f"{__name__}.{module}")
+        value = mod if attr is None else getattr(mod, attr)
+    elif not name.startswith("_") and importlib.util.find_spec(f"{__name__}.{name}"):
+        value = importlib.import_module(f"{__name__}.{name}")  # the package's modules
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     globals()[name] = value
     return value
 
