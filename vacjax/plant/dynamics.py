@@ -20,12 +20,11 @@ Design (why this is fast and still exact):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
-from typing import NamedTuple
-
-import contextlib
 import io
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
