@@ -8,6 +8,7 @@ Quickstart::
     metrics, trajectory = vacjax.simulate_batch(setup, params, instance)
 """
 
+from vacjax import lazy as _lazy
 from vacjax import xla_flags as _xla_flags
 
 # XLA:CPU's fusion emitters make vacjax's 7-DoF programs thousands of times slower; the flag that
@@ -40,22 +41,4 @@ _API = {
 __all__ = list(_API)
 
 
-def __getattr__(name: str):
-    import importlib
-    import importlib.util
-
-    if name in _API:
-        module, attr = _API[name]
-        value = getattr(importlib.import_module(module), attr)
-    elif not name.startswith("_") and importlib.util.find_spec(f"{__name__}.{name}"):
-        # a subpackage or module (vacjax.plant, vacjax.cli, …); its own submodules are imported
-        # as usual (import vacjax.sim.rollout), not as a side effect of `import vacjax`
-        value = importlib.import_module(f"{__name__}.{name}")
-    else:
-        raise AttributeError(f"module 'vacjax' has no attribute {name!r}")
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_API))
+__getattr__, __dir__ = _lazy.namespace(__name__, globals(), _API)

@@ -9,42 +9,27 @@ ablation and REPORT.md), ``command`` (the ``vacjax paper`` command).
 
 from __future__ import annotations
 
+from vacjax import lazy
+
 # Names resolve on first use, so the processes that draw the gallery (which import ``gallery``
 # and ``result`` only) start without JAX.
 _API = {
-    "readings": ("readings", None),
-    "SUMMARY_METRICS": ("readings", "SUMMARY_METRICS"),
-    "write_report": ("readings", "write_report"),
-    **{name: ("claims", name) for name in (
+    "readings": (".readings", None),
+    "SUMMARY_METRICS": (".readings", "SUMMARY_METRICS"),
+    "write_report": (".readings", "write_report"),
+    **{name: (".claims", name) for name in (
         "BOOTSTRAP", "OVERSHOOT", "POS_TRACKS", "TRACKS", "Claim", "Test", "bootstrap_ci",
         "build_claims")},
-    "main": ("command", "main"),
-    "register": ("command", "register"),
-    **{name: ("gallery", name) for name in ("FIG17", "FIG_TITLES", "PANEL_LETTERS",
+    "main": (".command", "main"),
+    "register": (".command", "register"),
+    **{name: (".gallery", name) for name in ("FIG17", "FIG_TITLES", "PANEL_LETTERS",
                                             "plot_fig17")},
-    "Result": ("result", "Result"),
-    **{name: ("run", name) for name in ("QUICK_DPI", "QUICK_DURATION", "QUICK_INSTANCES",
+    "Result": (".result", "Result"),
+    **{name: (".run", name) for name in ("QUICK_DPI", "QUICK_DURATION", "QUICK_INSTANCES",
                                         "draw_instances", "load_configs", "run_all")},
 }
 
 __all__ = sorted(_API)
 
 
-def __getattr__(name: str):
-    import importlib
-    import importlib.util
-
-    if name in _API:
-        module, attr = _API[name]
-        mod = importlib.import_module(f"{__name__}.{module}")
-        value = mod if attr is None else getattr(mod, attr)
-    elif not name.startswith("_") and importlib.util.find_spec(f"{__name__}.{name}"):
-        value = importlib.import_module(f"{__name__}.{name}")  # the package's modules
-    else:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_API))
+__getattr__, __dir__ = lazy.namespace(__name__, globals(), _API)
