@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import sys
+import threading
 import time
 from typing import Any, Callable, Hashable, Iterator
 
@@ -34,12 +35,33 @@ def signature(args) -> tuple:
 
 
 _compile_s = 0.0
+_active = 0  # compiles in flight (draw programs compile on worker threads)
+_since = 0.0
+_lock = threading.Lock()
 
 
 def compile_seconds() -> float:
-    """Seconds this process has spent in :func:`compile_program`'s compiles (lower + compile):
-    the studies subtract it to report throughput with compile excluded."""
-    return _compile_s
+    """Wall seconds this process has spent with at least one of :func:`compile_program`'s
+    compiles (lower + compile) in flight: the studies subtract it to report throughput with
+    compile excluded, so compiles that overlap on threads count once, not once per thread."""
+    with _lock:
+        return _compile_s + (time.perf_counter() - _since if _active else 0.0)
+
+
+@contextlib.contextmanager
+def _compiling() -> Iterator[None]:
+    global _compile_s, _active, _since
+    with _lock:
+        if _active == 0:
+            _since = time.perf_counter()
+        _active += 1
+    try:
+        yield
+    finally:
+        with _lock:
+            _active -= 1
+            if _active == 0:
+                _compile_s += time.perf_counter() - _since
 
 
 def compile_program(fn: Callable, *args, what: str, key: Hashable | None = None,
@@ -53,13 +75,12 @@ def compile_program(fn: Callable, *args, what: str, key: Hashable | None = None,
     if lowered is None and not hasattr(fn, "lower"):
         return fn
     def build():
-        global _compile_s
         if not quiet:
             log(f"compiling {what} …")
         t0 = time.perf_counter()
-        low = lowered if lowered is not None else fn.lower(*args)
-        compiled = low.compile(compiler_options) if compiler_options else low.compile()
-        _compile_s += time.perf_counter() - t0
+        with _compiling():
+            low = lowered if lowered is not None else fn.lower(*args)
+            compiled = low.compile(compiler_options) if compiler_options else low.compile()
         if not quiet:
             log(f"compiled {what} in {time.perf_counter() - t0:.1f} s")
         return compiled
