@@ -136,3 +136,37 @@ def test_compile_cache_first_run_and_cached():
     cc = bench.compile_cache_times("gen3_planar3", 2, 8)
     assert cc["cache_entries"] > 0
     assert cc["first_run_compile_s"] >= 0 and cc["cached_compile_s"] >= 0
+
+
+@pytest.fixture(scope="module")
+def roofline_run(tmp_path_factory, small_run):
+    """``--roofline`` at the small run's batch and horizon (its closed-loop program reused)."""
+    tmp = tmp_path_factory.mktemp("roofline")
+    rc = cli.main(_argv(tmp, "--batch", "2", "--roofline"))
+    return rc, json.loads((tmp / "b.json").read_text())
+
+
+def test_roofline_reports_cost_bandwidth_and_the_ceilings_they_imply(roofline_run, capsys):
+    rc, doc = roofline_run
+    r = doc["roofline"]
+    assert rc == 0 and r["model"] == "gen3_planar3" and r["batch"] == 2
+    assert r["flops"] > 0 and r["transcendentals"] > 0
+    # the step's kernels move at least the state a step must read and write
+    assert r["bytes_accessed"] >= r["state_bytes"] > 0
+    assert r["carry_bytes"] > r["histogram_bytes"] > 0
+    assert r["working_set_bytes"] > 2 * (r["carry_bytes"] - r["histogram_bytes"])
+    bw, rate = r["bandwidth_bytes_per_s"], r["closed_loop_steps_per_s"]
+    assert bw > 0 and rate > 0
+    assert r["ceiling_xla_traffic_steps_per_s"] == pytest.approx(bw / r["bytes_accessed"])
+    assert r["ceiling_state_traffic_steps_per_s"] == pytest.approx(bw / r["state_bytes"])
+    assert r["achieved_flops_per_s"] == pytest.approx(rate * r["flops"])
+    assert r["achieved_xla_bytes_per_s"] == pytest.approx(rate * r["bytes_accessed"])
+
+
+def test_step_cost_is_per_instance(roofline_run):
+    """Per instance: the same at 4× the batch, but for the work the batch shares (the law's
+    coefficients from the unbatched parameters), whose share per instance falls."""
+    a, b = bench.step_cost("gen3_planar3", 2), bench.step_cost("gen3_planar3", 8)
+    assert a["flops"] >= b["flops"] >= 0.95 * a["flops"]
+    assert b["transcendentals"] == pytest.approx(a["transcendentals"], rel=0.2)
+    assert b["state_bytes"] == a["state_bytes"]

@@ -89,12 +89,18 @@ def with_instance_axis(carry: Any, inst: Instance) -> Any:
     return jax.tree.map(leaf, carry, is_leaf=lambda x: isinstance(x, SimState))
 
 
+def advance(setup: Setup, plant: plant_lib.Plant, params: Params, inst: Instance, carry):
+    """One closed-loop step of one instance: ``(state, metrics accumulator)`` → the same after
+    the step, and the step's :class:`Record` — the body of every rollout's scan."""
+    state, acc = carry
+    state, rec, terms = step(setup, plant, params, inst, state)
+    return (state, met.update(acc, rec, terms, setup, plant, params)), rec
+
+
 def _scan_steps(setup, plant, params, inst, carry, n_steps, record):
     def body(c, _):
-        state, acc = c
-        state, rec, terms = step(setup, plant, params, inst, state)
-        acc = met.update(acc, rec, terms, setup, plant, params)
-        return (state, acc), (rec if record else None)
+        c, rec = advance(setup, plant, params, inst, c)
+        return c, (rec if record else None)
 
     return jax.lax.scan(body, carry, None, length=n_steps)
 

@@ -18,8 +18,10 @@ batch × steps / run time, measured after a warm-up call and ``block_until_ready
 Compile time (first call − steady call for (b); ``lower().compile()`` for (a)) and peak RSS are
 reported separately, with the device, date and versions. ``--scale`` prints throughput against
 batch size and horizon; ``--compile-cache`` measures first-run vs cached compile through the
-persistent compilation cache in fresh processes. The reference (c) and peer (d) run float64 and
-noise-free; ``tests/test_reference.py`` checks they compute vacjax's trajectory.
+persistent compilation cache in fresh processes; ``--roofline`` sets XLA's flops and bytes of one
+step against the device's measured memory bandwidth (what bounds the step). The reference (c)
+and peer (d) run float64 and noise-free; ``tests/test_reference.py`` checks they compute
+vacjax's trajectory.
 """
 
 from __future__ import annotations
@@ -374,6 +376,124 @@ HORIZON_COLUMNS = (("steps", "steps"),) + tuple(c for c in SCALE_COLUMNS if c[0]
 
 
 # ------------------------------------------------------------------------------------------
+# What bounds the step: XLA's cost of one step against the device's memory bandwidth
+# ------------------------------------------------------------------------------------------
+
+SECTOR_BYTES = 32  # smallest memory transaction of a GPU (a CPU moves 64-byte lines)
+
+
+def step_cost(model: str, batch: int = 64) -> dict[str, float]:
+    """XLA's cost analysis of one closed-loop step of the benchmark's law, per instance: the
+    scan's body (:func:`vacjax.sim.rollout.advance`) compiled as a program of its own, its
+    carry read from and written to device memory as in the loop. ``flops``,
+    ``transcendentals``, ``bytes_accessed`` (what the compiled program's kernels read and write,
+    the intermediates between them included) and ``state_bytes``: the traffic no implementation
+    avoids — the carry without its histogram read and written once, and one histogram bin's
+    sector each way (the per-instance draws and a row's parameters that a step reads come on
+    top)."""
+    import jax
+
+    from vacjax import compile_progress
+    from vacjax.sim import metrics as met
+    from vacjax.sim import rollout
+    from vacjax.studies.sweep import memory
+
+    cfg, setup, params, inst = build(model, batch, 2)
+    plant = rollout.plant_for(setup)
+    axes = rollout.all_batched(inst)
+
+    def init(i):
+        return rollout.with_instance_axis(
+            (rollout.init_state(setup, plant, params, i), rollout.init_metrics(plant, setup)), i)
+
+    state, acc = jax.jit(jax.vmap(init, in_axes=(axes,)))(inst)
+    k = state.k[0]  # the step counter is shared by the batch, as in the loop
+
+    def one(k, p, i, carry):
+        s, a = carry
+        (s, a), _ = rollout.advance(setup, plant, p, i, (s._replace(k=k), a))
+        return s._replace(k=None), a
+
+    # the carry donated, so that the histogram is updated in place as in the loop
+    fn = jax.jit(jax.vmap(one, in_axes=(None, None, axes, 0)), donate_argnums=3)
+    compiled = compile_progress.compile_program(
+        fn, k, params, inst, (state._replace(k=None), acc), key=("step-cost", setup),
+        what=f"one closed-loop step ({model}, batch {batch})")
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    carry = memory.carry_bytes(setup, cfg)
+    hist = met.HIST_BINS * np.dtype(plant.dtype).itemsize
+    draws = sum(x.nbytes for x in jax.tree.leaves(inst)) / batch
+    return {"model": model, "batch": batch,
+            # what each step touches across the batch (the histogram one bin per instance)
+            "working_set_bytes": float(batch * (carry - hist + draws)),
+            "flops": float(cost.get("flops", 0.0)) / batch,
+            "transcendentals": float(cost.get("transcendentals", 0.0)) / batch,
+            "bytes_accessed": float(cost.get("bytes accessed", 0.0)) / batch,
+            "carry_bytes": float(carry), "histogram_bytes": float(hist),
+            "state_bytes": 2.0 * (carry - hist) + 2.0 * SECTOR_BYTES}
+
+
+def memory_bandwidth(nbytes: int | None = None, repeat: int = 5) -> float:
+    """Bytes/s the default device moves through ``y = x + 1`` over a float32 array (read once,
+    written once; 1 GiB on an accelerator, 256 MiB on the CPU), best of ``repeat`` — the
+    ceiling a memory-bound step is measured against."""
+    import jax
+    import jax.numpy as jnp
+
+    if nbytes is None:
+        nbytes = (1 << 28) if jax.default_backend() == "cpu" else (1 << 30)
+    x = jnp.arange(nbytes // 4, dtype=jnp.float32)  # not zeros: nothing for the device to skip
+    f = jax.jit(lambda a: a + 1.0)
+    jax.block_until_ready(f(x))
+    best = float("inf")
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(x))
+        best = min(best, time.perf_counter() - t0)
+    return 2.0 * x.size * 4 / best
+
+
+def roofline(model: str, batch: int, steps: int, repeat: int = 3,
+             progress: bool = False) -> dict[str, Any]:
+    """:func:`step_cost` at ``batch``, the device's :func:`memory_bandwidth` and the measured
+    closed loop (b) at ``batch``, with the ceilings they imply: bandwidth / bytes per
+    instance-step for XLA's traffic and for the state's own."""
+    cost = step_cost(model, batch)
+    bw = memory_bandwidth()
+    row = bench_one(model, batch, steps, {"a", "c", "d", "e"}, repeat=repeat, notes=[],
+                    progress=progress)
+    rate = row["closed_loop_steps_per_s"]
+    return {**cost, "steps": steps, "bandwidth_bytes_per_s": bw,
+            "closed_loop_steps_per_s": rate, "compile_s": row["compile_s"],
+            "ceiling_xla_traffic_steps_per_s": bw / cost["bytes_accessed"],
+            "ceiling_state_traffic_steps_per_s": bw / cost["state_bytes"],
+            "achieved_flops_per_s": rate * cost["flops"],
+            "achieved_xla_bytes_per_s": rate * cost["bytes_accessed"]}
+
+
+def format_roofline(r: dict[str, Any]) -> str:
+    si = lambda v, unit: f"{_fmt(float(v))}{unit}".replace("M", " M").replace("k", " k")  # noqa: E731
+    return "\n".join([
+        f"one closed-loop step of {r['model']} (XLA's cost analysis, per instance): "
+        f"{r['flops']:.0f} flop, {r['transcendentals']:.0f} transcendentals, "
+        f"{r['bytes_accessed']:.0f} B accessed by its kernels; state floor "
+        f"{r['state_bytes']:.0f} B (carry {r['carry_bytes'] - r['histogram_bytes']:.0f} B "
+        f"read and written + one histogram bin)",
+        f"memory bandwidth (y = x + 1): {r['bandwidth_bytes_per_s'] / 1e9:.1f} GB/s; the "
+        f"batch's working set (carry without histogram + draws): "
+        f"{r['working_set_bytes'] / 2**20:.1f} MiB",
+        f"(b) at batch {r['batch']}, {r['steps']} steps: {si(r['closed_loop_steps_per_s'], '')} "
+        f"steps/s = {r['achieved_flops_per_s'] / 1e9:.1f} GFLOP/s, "
+        f"{r['achieved_xla_bytes_per_s'] / 1e9:.1f} GB/s of the kernels' traffic "
+        f"({100 * r['achieved_xla_bytes_per_s'] / r['bandwidth_bytes_per_s']:.0f} % of the "
+        "bandwidth)",
+        f"ceilings at this bandwidth: {si(r['ceiling_xla_traffic_steps_per_s'], '')} steps/s "
+        f"with the kernels' traffic, {si(r['ceiling_state_traffic_steps_per_s'], '')} with "
+        "the state's alone"])
+
+
+# ------------------------------------------------------------------------------------------
 # Persistent compilation cache: first run vs cached (issue 6 item 6)
 # ------------------------------------------------------------------------------------------
 
@@ -454,6 +574,9 @@ def register(sub) -> None:
     p.add_argument("--human", action="store_true",
                    help="time the arm-impedance human and the surface against the force curve "
                         "(per-step cost ratio) instead")
+    p.add_argument("--roofline", action="store_true",
+                   help="what bounds the step: XLA's flops and bytes per instance-step against "
+                        "the device's memory bandwidth and (b) at the largest --batch instead")
     p.add_argument("--quiet", action="store_true", help="no table on stdout")
     p.set_defaults(func=main)
 
@@ -510,6 +633,14 @@ def main(args) -> int:
                       f"{row['ratio_human']:.3f} (human), x{row['ratio_wall']:.3f} (human+wall)",
                       flush=True)
         write()
+        return 0
+
+    if args.roofline:
+        doc["roofline"] = roofline(args.model, max(args.batch), args.steps, args.repeat,
+                                   progress=not args.quiet)
+        write()
+        if not args.quiet:
+            print(format_roofline(doc["roofline"]), flush=True)
         return 0
 
     if args.scale:
