@@ -66,6 +66,10 @@ def test_table_shows_missing_values_as_dashes():
     assert "2.5M" in text and "—" in text and text.splitlines()[0].split()[0] == "batch"
 
 
+def test_rates_print_with_their_prefix():
+    assert [bench._fmt(v) for v in (954.0, 2.0e3, 4.56e8, 1.5e9)] == ["954", "2k", "456M", "1.5G"]
+
+
 @pytest.mark.parametrize(
     "argv,needle",
     [

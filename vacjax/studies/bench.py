@@ -32,6 +32,7 @@ import datetime
 import json
 import os
 import pathlib
+import re
 import resource
 import subprocess
 import sys
@@ -306,6 +307,8 @@ def _fmt(v, digits=3):
     if v is None:
         return "—"
     if isinstance(v, float):
+        if abs(v) >= 1e9:
+            return f"{v / 1e9:.{digits}g}G"
         if abs(v) >= 1e6:
             return f"{v / 1e6:.{digits}g}M"
         if abs(v) >= 1e3:
@@ -473,7 +476,7 @@ def roofline(model: str, batch: int, steps: int, repeat: int = 3,
 
 
 def format_roofline(r: dict[str, Any]) -> str:
-    si = lambda v, unit: f"{_fmt(float(v))}{unit}".replace("M", " M").replace("k", " k")  # noqa: E731
+    si = lambda v: re.sub(r"([kMG])$", r" \1", _fmt(float(v)))  # noqa: E731
     return "\n".join([
         f"one closed-loop step of {r['model']} (XLA's cost analysis, per instance): "
         f"{r['flops']:.0f} flop, {r['transcendentals']:.0f} transcendentals, "
@@ -483,13 +486,13 @@ def format_roofline(r: dict[str, Any]) -> str:
         f"memory bandwidth (y = x + 1): {r['bandwidth_bytes_per_s'] / 1e9:.1f} GB/s; the "
         f"batch's working set (carry without histogram + draws): "
         f"{r['working_set_bytes'] / 2**20:.1f} MiB",
-        f"(b) at batch {r['batch']}, {r['steps']} steps: {si(r['closed_loop_steps_per_s'], '')} "
+        f"(b) at batch {r['batch']}, {r['steps']} steps: {si(r['closed_loop_steps_per_s'])} "
         f"steps/s = {r['achieved_flops_per_s'] / 1e9:.1f} GFLOP/s, "
         f"{r['achieved_xla_bytes_per_s'] / 1e9:.1f} GB/s of the kernels' traffic "
         f"({100 * r['achieved_xla_bytes_per_s'] / r['bandwidth_bytes_per_s']:.0f} % of the "
         "bandwidth)",
-        f"ceilings at this bandwidth: {si(r['ceiling_xla_traffic_steps_per_s'], '')} steps/s "
-        f"with the kernels' traffic, {si(r['ceiling_state_traffic_steps_per_s'], '')} with "
+        f"ceilings at this bandwidth: {si(r['ceiling_xla_traffic_steps_per_s'])} steps/s "
+        f"with the kernels' traffic, {si(r['ceiling_state_traffic_steps_per_s'])} with "
         "the state's alone"])
 
 
