@@ -393,7 +393,8 @@ def step_cost(model: str, batch: int = 64) -> dict[str, float]:
     the intermediates between them included) and ``state_bytes``: the traffic no implementation
     avoids — the carry without its histogram read and written once, and one histogram bin's
     sector each way (the per-instance draws and a row's parameters that a step reads come on
-    top)."""
+    top). A branch of the step (the AFC margin's sample every tenth step) counts as taken; a
+    backend without a cost analysis gives zeros."""
     import jax
 
     from vacjax import compile_progress
@@ -422,8 +423,8 @@ def step_cost(model: str, batch: int = 64) -> dict[str, float]:
     compiled = compile_progress.compile_program(
         fn, k, params, inst, (state._replace(k=None), acc), key=("step-cost", setup),
         what=f"one closed-loop step ({model}, batch {batch})")
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    cost = compiled.cost_analysis() or {}
+    cost = (cost[0] if cost else {}) if isinstance(cost, (list, tuple)) else cost
     carry = memory.carry_bytes(setup, cfg)
     hist = met.HIST_BINS * np.dtype(plant.dtype).itemsize
     draws = sum(x.nbytes for x in jax.tree.leaves(inst)) / batch
@@ -469,31 +470,33 @@ def roofline(model: str, batch: int, steps: int, repeat: int = 3,
     rate = row["closed_loop_steps_per_s"]
     return {**cost, "steps": steps, "bandwidth_bytes_per_s": bw,
             "closed_loop_steps_per_s": rate, "compile_s": row["compile_s"],
-            "ceiling_xla_traffic_steps_per_s": bw / cost["bytes_accessed"],
+            "ceiling_xla_traffic_steps_per_s": (bw / cost["bytes_accessed"]
+                                                if cost["bytes_accessed"] > 0 else None),
             "ceiling_state_traffic_steps_per_s": bw / cost["state_bytes"],
             "achieved_flops_per_s": rate * cost["flops"],
             "achieved_xla_bytes_per_s": rate * cost["bytes_accessed"]}
 
 
 def format_roofline(r: dict[str, Any]) -> str:
-    si = lambda v: re.sub(r"([kMG])$", r" \1", _fmt(float(v)))  # noqa: E731
-    return "\n".join([
-        f"one closed-loop step of {r['model']} (XLA's cost analysis, per instance): "
-        f"{r['flops']:.0f} flop, {r['transcendentals']:.0f} transcendentals, "
-        f"{r['bytes_accessed']:.0f} B accessed by its kernels; state floor "
-        f"{r['state_bytes']:.0f} B (carry {r['carry_bytes'] - r['histogram_bytes']:.0f} B "
-        f"read and written + one histogram bin)",
-        f"memory bandwidth (y = x + 1): {r['bandwidth_bytes_per_s'] / 1e9:.1f} GB/s; the "
-        f"batch's working set (carry without histogram + draws): "
-        f"{r['working_set_bytes'] / 2**20:.1f} MiB",
-        f"(b) at batch {r['batch']}, {r['steps']} steps: {si(r['closed_loop_steps_per_s'])} "
-        f"steps/s = {r['achieved_flops_per_s'] / 1e9:.1f} GFLOP/s, "
-        f"{r['achieved_xla_bytes_per_s'] / 1e9:.1f} GB/s of the kernels' traffic "
-        f"({100 * r['achieved_xla_bytes_per_s'] / r['bandwidth_bytes_per_s']:.0f} % of the "
-        "bandwidth)",
-        f"ceilings at this bandwidth: {si(r['ceiling_xla_traffic_steps_per_s'])} steps/s "
-        f"with the kernels' traffic, {si(r['ceiling_state_traffic_steps_per_s'])} with "
-        "the state's alone"])
+    si = lambda v: re.sub(r"([kMG])$", r" \1", _fmt(None if v is None else float(v)))  # noqa: E731
+    cost = (f"one closed-loop step of {r['model']} (XLA's cost analysis, per instance): "
+            f"{r['flops']:.0f} flop, {r['transcendentals']:.0f} transcendentals, "
+            f"{r['bytes_accessed']:.0f} B accessed by its kernels; state floor "
+            f"{r['state_bytes']:.0f} B (carry {r['carry_bytes'] - r['histogram_bytes']:.0f} B "
+            "read and written + one histogram bin)")
+    memory = (f"memory bandwidth (y = x + 1): {r['bandwidth_bytes_per_s'] / 1e9:.1f} GB/s; the "
+              "batch's working set (carry without histogram + draws): "
+              f"{r['working_set_bytes'] / 2**20:.1f} MiB")
+    share = 100 * r["achieved_xla_bytes_per_s"] / r["bandwidth_bytes_per_s"]
+    measured = (f"(b) at batch {r['batch']}, {r['steps']} steps: "
+                f"{si(r['closed_loop_steps_per_s'])} steps/s = "
+                f"{r['achieved_flops_per_s'] / 1e9:.1f} GFLOP/s, "
+                f"{r['achieved_xla_bytes_per_s'] / 1e9:.1f} GB/s of the kernels' traffic "
+                f"({share:.0f} % of the bandwidth)")
+    ceilings = (f"ceilings at this bandwidth: {si(r['ceiling_xla_traffic_steps_per_s'])} steps/s "
+                f"with the kernels' traffic, {si(r['ceiling_state_traffic_steps_per_s'])} with "
+                "the state's alone")
+    return "\n".join([cost, memory, measured, ceilings])
 
 
 # ------------------------------------------------------------------------------------------
