@@ -19,7 +19,7 @@ from vacjax.setup import config as config_lib
 from vacjax.setup.errors import ConfigError
 from vacjax.sim import human, interaction, metrics, rollout
 
-POLE_RTOL = 0.05  # the 5 %: the sampled loop (1 kHz vs ≤ 7 Hz) shifts poles by ~ωΔt
+POLE_RTOL = 0.05  # 5 %: the sampled loop (1 kHz vs ≤ 7 Hz) shifts poles by ~ωΔt
 ENERGY_RTOL = 0.01  # of the initial energy: O(Δt) integration and the one-sample F/T inertia
 PENETRATION_TOL = 2e-5  # m: the damper's D_env ṗ at the end (ṗ ≲ 1e-4 m/s) and float32
 FORCE_RTOL = 0.01  # steady contact force vs the pressing force (residual motion, rounding)

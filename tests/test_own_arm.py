@@ -31,7 +31,7 @@ TOL_MASS_MATRIX = 1e-10  # relative to max |H|
 TOL_BIAS = 1e-9  # N·m
 TOL_JACOBIAN = 1e-11  # m/rad
 N_STATES = 8
-TRACK_TOL = 1e-3  # m/s: the exact-model closed loop follows its admittance (issue's bound)
+TRACK_TOL = 1e-3  # m/s: the exact-model closed loop follows its admittance
 # A push that starts at once, so a short horizon moves the arm (N on x).
 PUSH = {"force.profile": "step", "force.params": {"value": -4.0, "t0": 0.02, "rise": 0.05}}
 

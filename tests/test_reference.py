@@ -1,4 +1,4 @@
-"""The benchmark's NumPy/MuJoCo-C implementations compute vacjax's trajectory (issue 6).
+"""The benchmark's NumPy/MuJoCo-C implementations compute vacjax's trajectory.
 
 (b) vacjax (float64), (c) the one-at-a-time reference over ``mj_step1``/``mj_step2`` and (d) the
 ``mujoco.batch`` peer run the same control law; on a noise-free instance they must agree to

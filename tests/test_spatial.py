@@ -1,4 +1,4 @@
-"""The full 7-DoF Gen3 with a 6-D task space (issue 7).
+"""The full 7-DoF Gen3 with a 6-D task space.
 
 Units: m, rad, s, kg, N, N·m. Fast tests: operational-space dynamics against MuJoCo C (float64),
 the null-space torque at random states through ``rollout.step`` (float64), the orientation chart,

@@ -36,7 +36,7 @@ class ModelSpec:
       rotational: per axis, True for an orientation row (units rad, N·m, kg·m²).
       q0: default initial joint angles (rad), away from the singular configuration.
       dynamics: 'inverse' (square J: H_w = J#ᵀ H J#, SPEC §2) or 'operational'
-        (redundant arm: Λ = (J H⁻¹ Jᵀ)⁻¹, issue 7).
+        (redundant arm: Λ = (J H⁻¹ Jᵀ)⁻¹).
       description: one line for listings.
     """
 
@@ -89,7 +89,7 @@ MODEL_SPECS: dict[str, ModelSpec] = {
         rotational=(False, False, False, True, True, True),
         q0=(0.0, 0.35, 0.0, 1.9, 0.0, 0.85, 1.5708),
         dynamics="operational",
-        description="Kinova Gen3 7-DoF with FT-300 and handle, 6-D task space (issue 7)",
+        description="Kinova Gen3 7-DoF with FT-300 and handle, 6-D task space",
     ),
 }
 

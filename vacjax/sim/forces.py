@@ -184,7 +184,7 @@ def _paper_push(n_axes, axis, *, nominal, peak, times):
 
 def _paper_push_3d(n_axes, axis, *, nominal, peak, times, weights):
     """The seed's push on three consecutive task axes ``axis, axis+1, axis+2`` at once (the
-    spatial arm, issue 7): axis ``axis + j`` carries ``weights[j]`` × the ``paper-push`` values
+    spatial arm): axis ``axis + j`` carries ``weights[j]`` × the ``paper-push`` values
     (same timing, so the push keeps its direction and changes its magnitude). Default weights
     (1, 0.6, 0.4): −5/−7 N on x, −3/−4.2 N on y, −2/−2.8 N on z. Weights past the model's last
     axis are dropped (like every named profile, it builds on any model and axis)."""

@@ -1,4 +1,4 @@
-"""``vacjax bench``: vacjax against the alternatives, side by side in one process (issue 6).
+"""``vacjax bench``: vacjax against the alternatives, side by side in one process.
 
 Five ways to run the same study, each reported as controlled (or physics) steps per second =
 batch × steps / run time, measured after a warm-up call and ``block_until_ready``:
@@ -342,7 +342,7 @@ def format_table(rows, columns=TABLE_COLUMNS) -> str:
 
 
 # ------------------------------------------------------------------------------------------
-# Scale curves (issue 6 item 3)
+# Scale curves
 # ------------------------------------------------------------------------------------------
 
 
@@ -500,7 +500,7 @@ def format_roofline(r: dict[str, Any]) -> str:
 
 
 # ------------------------------------------------------------------------------------------
-# Persistent compilation cache: first run vs cached (issue 6 item 6)
+# Persistent compilation cache: first run vs cached
 # ------------------------------------------------------------------------------------------
 
 

@@ -1,4 +1,4 @@
-"""Scenarios of the full 7-DoF Gen3 with a 6-D task space (issue 7, beyond the paper).
+"""Scenarios of the full 7-DoF Gen3 with a 6-D task space (beyond the paper).
 
 Task space (``vacjax.plant.models.MODEL_SPECS["gen3"]``): x = (p_x, p_y, p_z, e_x, e_y, e_z) with p the
 handle position (m) and e = log(R R₀ᵀ) the world-frame orientation error from the handle's
