@@ -23,6 +23,16 @@ from vacjax.sim.step import step
 from vacjax.types import Instance, Params, Setup, SimState
 
 
+INSTANCE_AXIS = "instances"  # the one axis of a device mesh over a batch's instances
+
+
+def instance_mesh(devices=None) -> jax.sharding.Mesh:
+    """A one-axis device mesh (:data:`INSTANCE_AXIS`) over ``devices``, default this process's
+    local devices (under jax.distributed the others belong to other processes)."""
+    devices = jax.local_devices() if devices is None else devices
+    return jax.sharding.Mesh(np.asarray(devices), (INSTANCE_AXIS,))
+
+
 def plant_for(setup: Setup) -> plant_lib.Plant:
     """The plant a Setup simulates (cached per model, kinematics path and float width)."""
     return plant_lib.load_plant(setup.model_spec or setup.model, kinematics=setup.kinematics)
@@ -188,19 +198,20 @@ def batched_run(setup, params_axes: Any = None, inst_axes: Any = None, *, device
                 return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
         if devices <= 0:
             return jax.jit(batched)
-        from jax.sharding import Mesh, PartitionSpec as P
+        from jax.sharding import PartitionSpec as P
 
         # Load (and cache) the MJX model eagerly on a device of this process: under
         # jax.distributed, jax.devices()[0] may belong to another process.
         with jax.default_device(jax.local_devices()[0]):
             plant_for(setup)
-        mesh = Mesh(np.array(jax.local_devices()[:devices]), ("instance",))
-        split = lambda axes: jax.tree.map(lambda a: P() if a is None else P("instance"), axes,
+        mesh = instance_mesh(jax.local_devices()[:devices])
+        rows = P(INSTANCE_AXIS)
+        split = lambda axes: jax.tree.map(lambda a: P() if a is None else rows, axes,
                                           is_leaf=lambda x: x is None)
         # check_vma=False: the scan carry starts from replicated Params and becomes
         # per-instance after one step; no collective is involved, so nothing to check.
         fn = jax.shard_map(batched, mesh=mesh, in_specs=(split(params_axes), split(inst_axes)),
-                           out_specs=P("instance"), check_vma=False)
+                           out_specs=rows, check_vma=False)
         return jax.jit(fn)
 
     return programs.cached(key, build)

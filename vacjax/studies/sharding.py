@@ -12,9 +12,10 @@ from typing import Any
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import NamedSharding, PartitionSpec
 
-AXIS = "instances"
+from vacjax.sim.rollout import INSTANCE_AXIS as AXIS
+from vacjax.sim.rollout import instance_mesh
 
 
 def launch_bound() -> bool:
@@ -23,11 +24,6 @@ def launch_bound() -> bool:
     studies batch more per call there; the CPU keeps its one-by-one layout and its bits
     (XLA:CPU compiles each batch size and program its own way)."""
     return jax.default_backend() != "cpu"
-
-
-def instance_mesh(devices=None) -> Mesh:
-    devices = jax.local_devices() if devices is None else devices
-    return Mesh(np.asarray(devices), (AXIS,))
 
 
 def even_devices(rows: int) -> int:
