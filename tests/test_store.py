@@ -148,6 +148,45 @@ def test_chunk_size_does_not_change_results(small_spec, small_store, chunk):
         assert got[m].astype(want.dtype).tobytes() == want.tobytes(), m
 
 
+def test_program_width_by_backend_and_arm():
+    """The CPU's fixed width follows the arm (where each one's cost per instance-step stops
+    falling); a GPU runs a chunk as one sub-batch."""
+    assert sweep.program_width("cpu", 2) == sweep.program_width("cpu", 3) == 64
+    assert sweep.program_width("cpu", 7) == 256
+    assert sweep.program_width("gpu", 3) is None
+    assert sweep.make_plan(sweep.load_spec(ROOT / "sweeps" / "small.toml")).width == 64
+
+
+@pytest.mark.parametrize("chunk", [1, 5, 8, 12, 16, 32])
+def test_every_chunk_fits_the_fewest_sub_batches(small_spec, chunk):
+    """A slot is as many whole sub-batches as the widest chunk of a cell spans with each
+    instance in lane (index mod width): every chunk fits, in its own lanes, and one needs them
+    all (width 8 against 32 instances: chunks that cross a sub-batch and chunks that do not)."""
+    import dataclasses
+
+    plan = dataclasses.replace(sweep.make_plan(small_spec, chunk=chunk), fixed_width=8)
+    spans = []
+    for j in range(plan.chunks_per_cell):
+        rows, pos = sweep._slot(plan, j)
+        assert len(rows) == plan.program_batch and pos.max() < plan.program_batch
+        assert np.array_equal(rows[pos], plan.block(j))
+        assert np.array_equal(pos % plan.width, plan.block(j) % plan.width)
+        spans.append(pos.max() // plan.width + 1)
+    assert max(spans) == plan.sub_batches == {1: 1, 5: 2, 8: 1, 12: 2, 16: 2, 32: 4}[chunk]
+
+
+def test_lanes_that_wrap_keep_the_bits(small_spec, monkeypatch):
+    """Below the cell's instance count the width wraps: instance i runs in lane i mod width of
+    its sub-batch, so chunks of 5 (crossing sub-batches) and of 32 (four whole ones) agree bit
+    for bit."""
+    monkeypatch.setitem(sweep.PROGRAM_WIDTH, "cpu", ((None, 8),))
+    plans = [sweep.make_plan(small_spec, chunk=c) for c in (5, 32)]
+    assert [p.width for p in plans] == [8, 8]
+    a, b = (sweep.evaluate_cell(p, 2) for p in plans)
+    for m in small_spec.metrics:
+        assert a[m].tobytes() == b[m].tobytes(), m
+
+
 def test_same_seed_same_chunk_same_bits(small_spec, small_store, tmp_path):
     store = tmp_path / "again.zarr"
     sweep.run_sweep(small_spec, store, progress=False)

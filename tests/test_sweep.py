@@ -252,7 +252,9 @@ def test_calls_spanning_cells_equal_one_chunk_per_call_bit_for_bit(spec, full_st
     assert plan.units > 1 and len(plan.calls(plan.jobs())) == 1
     narrow = tmp_path / "narrow.zarr"
     info = sweep.run_sweep(spec, narrow, batch=spec.chunk, progress=False)
-    assert info["calls"] == spec.n_cells * 2 and info["batch"] == spec.chunk
+    one = sweep.make_plan(spec, batch=spec.chunk)  # one chunk's slot per call
+    assert one.units == 1
+    assert info["calls"] == spec.n_cells * 2 and info["batch"] == one.program_batch
     _assert_same(_load(full_store), _load(narrow), spec.metrics)
 
 

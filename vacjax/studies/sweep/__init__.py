@@ -4,7 +4,7 @@ evaluation and the store. The spec format and how a grid maps onto compiled prog
 docs/sweep.md; every spec key with its default and units in docs/config.md.
 
 Bit-reproducibility: an instance's inputs depend on ``(seed, cell, index)`` only, and its
-lane in the fixed-width program is ``index mod PROGRAM_WIDTH`` (on the CPU), so its bits do
+lane in the fixed-width program is ``index mod W`` (on the CPU, W from :data:`PROGRAM_WIDTH`), so its bits do
 not depend on the chunk size, the cell's other instances or ``--cells``.
 
 Files, from the bottom up: ``spec`` (the spec and its cells), ``layout`` (where a chunk lives),
@@ -31,7 +31,7 @@ from .memory import (DEFAULT_MEMORY_MB, WORKSPACE_FACTOR, available_memory_mb,
                      bytes_per_instance, carry_bytes, check_batch_memory)
 from .metadata import _open_attrs, describe_husk, spec_of_store
 from .plan import (AUTO_BATCH, MAX_AUTO_CHUNK, MIN_PROGRAM_BATCH, PROGRAM_WIDTH, Plan,
-                   make_plan)
+                   make_plan, program_width)
 from .run import FAIL_ENV, run_sweep
 from .spec import (SPEC_SECTIONS, SWEEP_FIELDS, SWEEP_KEYS, Axis, Spec, SweepError,
                    cell_configs, cell_index_tuple, cell_overrides, load_spec, parse_spec)
@@ -49,6 +49,6 @@ __all__ = [
     "check_store", "chunk_digest", "collect_units", "config_lib", "create_store", "describe",
     "describe_husk", "dispatch_units", "done_chunks", "evaluate_blocks", "evaluate_cell", "evaluate_chunk", "evaluate_units",
     "fingerprint", "fingerprint_id", "init_distributed", "load_spec", "main", "main_verify",
-    "make_plan", "open_store", "parse_spec", "register", "repair_layout", "run_sweep",
+    "make_plan", "open_store", "parse_spec", "program_width", "register", "repair_layout", "run_sweep",
     "spec_of_store", "store_bytes", "verify_store",
 ]

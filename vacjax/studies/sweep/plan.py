@@ -19,13 +19,30 @@ from .spec import Spec, SweepError, cell_configs
 MAX_AUTO_CHUNK = 2048
 # On XLA:CPU the float rounding of an instance depends on the width of the vmapped program and
 # on the instance's lane in it (the same 16 draws shifted by one lane change 15/15 values at
-# ~1e-6 relative), so the program is a fixed-width vmap of PROGRAM_WIDTH lanes, mapped
-# (lax.map) over as many sub-batches as a chunk needs, and instance i always runs in lane
-# i mod PROGRAM_WIDTH: its bits depend on (seed, cell, i) and the width, never on the chunk
-# size (a lax.map over n sub-batches reproduces the plain width-W program on each, measured).
-# Other backends run one sub-batch of the whole chunk (lane = position in the chunk).
-PROGRAM_WIDTH = {"cpu": 16}
+# ~1e-6 relative), so the program is a fixed-width vmap of W lanes, mapped (lax.map) over as
+# many sub-batches as a chunk needs, and instance i always runs in lane i mod W: its bits depend
+# on (seed, cell, i) and W, never on the chunk size (a lax.map over n sub-batches reproduces
+# the plain width-W program on each, measured). Other backends run one sub-batch of the whole
+# chunk (lane = position in the chunk).
+# W is where the width-W program's cost per instance-step stops falling, by the most joints of
+# the sweep's arms. This project's 2-core x86-64 CPU, a metrics-only call of 1024 rows, M
+# instance-steps/s (2026-12-17, runs in turn): gen3_planar3 (1000 steps) 16 lanes 0.31–0.45,
+# 32: 0.54–0.72, 64: 0.80–1.06, 128: 0.86–1.03; the 7-DoF gen3 (200 steps, 256 rows) 16: 0.067,
+# 64: 0.126, 256: 0.211. A slot holds whole sub-batches, so a chunk smaller than W is padded:
+# W stays within the shipped studies' 256 instances per cell.
+PROGRAM_WIDTH: dict[str, tuple[tuple[int | None, int], ...]] = {
+    "cpu": ((3, 64), (None, 256)),  # (most joints, lanes), None: any number
+}
 MIN_PROGRAM_BATCH = 2
+
+
+def program_width(backend: str, joints: int) -> int | None:
+    """Lanes of the fixed-width program on ``backend`` for arms of up to ``joints`` joints
+    (:data:`PROGRAM_WIDTH`), or None where the backend runs each chunk as one sub-batch."""
+    for most, lanes in PROGRAM_WIDTH.get(backend, ()):
+        if most is None or joints <= most:
+            return lanes
+    return None
 # Instances per device and call when --batch is not given: on a CPU the cost per instance-step
 # stops falling at ~256 and is flat to 16 384 (README, CPU scale); a GPU is launch-bound below
 # ~16 384 and fills from 65 536 (README, H100 scale). The memory budget caps both.
@@ -41,6 +58,7 @@ class Plan:
     chunk: int  # instances per chunk: the unit of storage, checksums and completion markers
     n_devices: int
     units: int = 1  # chunks per device and call: a call spans cells of one Setup group
+    fixed_width: int | None = None  # lanes of the fixed-width program (program_width), if any
 
     @property
     def call_batch(self) -> int:
@@ -53,27 +71,24 @@ class Plan:
 
     @property
     def width(self) -> int:
-        """Lane period of a chunk's slot: PROGRAM_WIDTH on its backend (instance i in lane
-        i mod width), else the chunk itself."""
-        import jax
-
-        return PROGRAM_WIDTH.get(jax.default_backend()) or max(self.chunk, MIN_PROGRAM_BATCH)
+        """Lane period of a chunk's slot: the fixed width where the backend has one (instance i
+        in lane i mod width), else the chunk itself."""
+        return self.fixed_width or max(self.chunk, MIN_PROGRAM_BATCH)
 
     @property
     def lanes(self) -> int:
-        """Lanes of the compiled vmap: the fixed PROGRAM_WIDTH where the backend has one (the
-        call is mapped over sub-batches of it, so bits never depend on the call), else the
-        whole call (a GPU wants every instance of the call in one launch)."""
-        import jax
-
-        return PROGRAM_WIDTH.get(jax.default_backend()) or self.call_batch
+        """Lanes of the compiled vmap: the fixed width where the backend has one (the call is
+        mapped over sub-batches of it, so bits never depend on the call), else the whole call
+        (a GPU wants every instance of the call in one launch)."""
+        return self.fixed_width or self.call_batch
 
     @property
     def sub_batches(self) -> int:
-        """Sub-batches of ``width`` lanes per chunk slot: enough for a chunk that starts at any
-        lane."""
+        """Sub-batches of ``width`` lanes per chunk slot: the most that any chunk of a cell
+        spans (chunk j starts in lane j·chunk mod width)."""
         w = self.width
-        return math.ceil(self.chunk / w) + (1 if self.chunk % w else 0)
+        return max(math.ceil((j * self.chunk % w + len(self.block(j))) / w)
+                   for j in range(self.chunks_per_cell))
 
     @property
     def program_batch(self) -> int:
@@ -157,9 +172,14 @@ def make_plan(spec: Spec, chunk: int | None = None, memory_mb: float | None = No
                          f"(0 or omitted: sized from the memory budget)")
     if memory_mb is not None and not (math.isfinite(memory_mb) and memory_mb > 0):
         raise SweepError(f"--memory-budget {memory_mb}: expected a positive number of MB")
+    from vacjax.sim import rollout
+
+    width = program_width(jax.default_backend(),
+                          max(rollout.plant_for(s).nv for s in setups))
     c = chunk or spec.chunk
     if c:
-        need = bytes_per_instance(setups[0], configs[0]) * (c + 2 * 16) / 2**20
+        pad = 2 * (width or 0)  # a slot of whole sub-batches
+        need = bytes_per_instance(setups[0], configs[0]) * (c + pad) / 2**20
         have = available_memory_mb(fraction=1.0)
         if need > have:
             raise SweepError(
@@ -172,7 +192,7 @@ def make_plan(spec: Spec, chunk: int | None = None, memory_mb: float | None = No
         # CPU throughput is flat beyond ~2k instances (bench --scale); a GPU wants 64k+
         cap = MAX_AUTO_CHUNK if jax.default_backend() == "cpu" else 1 << 18
         c = max(MIN_PROGRAM_BATCH, min(c, cap, spec.instances))
-    plan = Plan(spec, configs, setups, group_of_cell, c, n_dev)
+    plan = Plan(spec, configs, setups, group_of_cell, c, n_dev, fixed_width=width)
     if batch is not None and (isinstance(batch, bool) or batch < 1):
         raise SweepError(f"--batch {batch}: expected a positive number of instances per device "
                          f"and call (omit it: sized from the device and its memory)")
