@@ -148,13 +148,17 @@ def test_chunk_size_does_not_change_results(small_spec, small_store, chunk):
         assert got[m].astype(want.dtype).tobytes() == want.tobytes(), m
 
 
-def test_program_width_by_backend_and_arm():
+def test_program_width_by_backend_arm_and_instances():
     """The CPU's fixed width follows the arm (where each one's cost per instance-step stops
-    falling); a GPU runs a chunk as one sub-batch."""
-    assert sweep.program_width("cpu", 2) == sweep.program_width("cpu", 3) == 64
-    assert sweep.program_width("cpu", 7) == 256
-    assert sweep.program_width("gpu", 3) is None
-    assert sweep.make_plan(sweep.load_spec(ROOT / "sweeps" / "small.toml")).width == 64
+    falling), at most the largest power of two within a cell's instances (no padded lanes); a
+    GPU runs a chunk as one sub-batch."""
+    assert sweep.program_width("cpu", 2, 256) == sweep.program_width("cpu", 3, 1000) == 64
+    assert sweep.program_width("cpu", 7, 256) == 256
+    assert sweep.program_width("cpu", 7, 64) == sweep.program_width("cpu", 7, 100) == 64
+    assert sweep.program_width("cpu", 3, 1) == sweep.MIN_PROGRAM_BATCH
+    assert sweep.program_width("gpu", 3, 256) is None
+    small = sweep.load_spec(ROOT / "sweeps" / "small.toml")  # 32 instances per cell
+    assert sweep.make_plan(small).width == 32
 
 
 @pytest.mark.parametrize("chunk", [1, 5, 8, 12, 16, 32])

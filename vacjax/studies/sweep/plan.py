@@ -25,24 +25,30 @@ MAX_AUTO_CHUNK = 2048
 # the plain width-W program on each, measured). Other backends run one sub-batch of the whole
 # chunk (lane = position in the chunk).
 # W is where the width-W program's cost per instance-step stops falling, by the most joints of
-# the sweep's arms. This project's 2-core x86-64 CPU, a metrics-only call of 1024 rows, M
-# instance-steps/s (2026-12-17, runs in turn): gen3_planar3 (1000 steps) 16 lanes 0.31–0.45,
-# 32: 0.54–0.72, 64: 0.80–1.06, 128: 0.86–1.03; the 7-DoF gen3 (200 steps, 256 rows) 16: 0.067,
-# 64: 0.126, 256: 0.211. A slot holds whole sub-batches, so a chunk smaller than W is padded:
-# W stays within the shipped studies' 256 instances per cell.
+# the sweep's arms. This project's 2-core x86-64 CPU, M instance-steps/s of a metrics-only call
+# (2026-12-17, widths in turn): gen3_planar3 (1024 rows, 1000 steps) 16 lanes 0.31–0.45, 32:
+# 0.54–0.72, 64: 0.80–1.06, 128: 0.86–1.03; the 7-DoF gen3 (256 rows, 200 steps) 16: 0.067,
+# 64: 0.14–0.15, 128: 0.19, 256: 0.25–0.26. A slot holds whole sub-batches, so a cell of fewer
+# instances than W would be padded: W is then the largest power of two within the spec's
+# instances (a 64-instance gen3 study runs at 0.14 M/s on 64 lanes, not at a quarter of 0.25 M
+# on 256).
 PROGRAM_WIDTH: dict[str, tuple[tuple[int | None, int], ...]] = {
     "cpu": ((3, 64), (None, 256)),  # (most joints, lanes), None: any number
 }
 MIN_PROGRAM_BATCH = 2
 
 
-def program_width(backend: str, joints: int) -> int | None:
-    """Lanes of the fixed-width program on ``backend`` for arms of up to ``joints`` joints
-    (:data:`PROGRAM_WIDTH`), or None where the backend runs each chunk as one sub-batch."""
+def program_width(backend: str, joints: int, instances: int) -> int | None:
+    """Lanes of the fixed-width program on ``backend`` for arms of up to ``joints`` joints and
+    ``instances`` instances per cell (:data:`PROGRAM_WIDTH`, at most the largest power of two
+    within ``instances``), or None where the backend runs each chunk as one sub-batch."""
     for most, lanes in PROGRAM_WIDTH.get(backend, ()):
         if most is None or joints <= most:
-            return lanes
+            within = 1 << (max(instances, 1).bit_length() - 1)
+            return max(min(lanes, within), MIN_PROGRAM_BATCH)
     return None
+
+
 # Instances per device and call when --batch is not given: on a CPU the cost per instance-step
 # stops falling at ~256 and is flat to 16 384 (README, CPU scale); a GPU is launch-bound below
 # ~16 384 and fills from 65 536 (README, H100 scale). The memory budget caps both.
@@ -175,7 +181,7 @@ def make_plan(spec: Spec, chunk: int | None = None, memory_mb: float | None = No
     from vacjax.sim import rollout
 
     width = program_width(jax.default_backend(),
-                          max(rollout.plant_for(s).nv for s in setups))
+                          max(rollout.plant_for(s).nv for s in setups), spec.instances)
     c = chunk or spec.chunk
     if c:
         pad = 2 * (width or 0)  # a slot of whole sub-batches
