@@ -4,8 +4,9 @@ evaluation and the store. The spec format and how a grid maps onto compiled prog
 docs/sweep.md; every spec key with its default and units in docs/config.md.
 
 Bit-reproducibility: an instance's inputs depend on ``(seed, cell, index)`` only, and its
-lane in the fixed-width program is ``index mod W`` (on the CPU, W from :data:`PROGRAM_WIDTH`), so its bits do
-not depend on the chunk size, the cell's other instances or ``--cells``.
+lane in the fixed-width program is ``index mod W`` (on the CPU; W from the arm and the spec's
+instances per cell, :func:`program_width`), so its bits do not depend on the chunk size, the
+cell's other instances or ``--cells``.
 
 Files, from the bottom up: ``spec`` (the spec and its cells), ``layout`` (where a chunk lives),
 ``memory`` (working memory per instance and device), ``plan`` (cells → groups → chunks → calls),
@@ -49,6 +50,6 @@ __all__ = [
     "check_store", "chunk_digest", "collect_units", "config_lib", "create_store", "describe",
     "describe_husk", "dispatch_units", "done_chunks", "evaluate_blocks", "evaluate_cell", "evaluate_chunk", "evaluate_units",
     "fingerprint", "fingerprint_id", "init_distributed", "load_spec", "main", "main_verify",
-    "make_plan", "open_store", "parse_spec", "program_width", "register", "repair_layout", "run_sweep",
-    "spec_of_store", "store_bytes", "verify_store",
+    "make_plan", "open_store", "parse_spec", "program_width", "register", "repair_layout",
+    "run_sweep", "spec_of_store", "store_bytes", "verify_store",
 ]

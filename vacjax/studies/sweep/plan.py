@@ -4,6 +4,7 @@ that keep an instance's bits independent of the chunk size, and how many chunks 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Sequence
 
@@ -88,13 +89,14 @@ class Plan:
         (a GPU wants every instance of the call in one launch)."""
         return self.fixed_width or self.call_batch
 
-    @property
+    @functools.cached_property
     def sub_batches(self) -> int:
         """Sub-batches of ``width`` lanes per chunk slot: the most that any chunk of a cell
-        spans (chunk j starts in lane j·chunk mod width)."""
-        w = self.width
-        return max(math.ceil((j * self.chunk % w + len(self.block(j))) / w)
-                   for j in range(self.chunks_per_cell))
+        spans (chunk j starts in lane j·chunk mod width; the starts repeat with a period of
+        width / gcd(chunk, width) chunks, and the last chunk may be short)."""
+        w, c, n = self.width, self.chunk, self.chunks_per_cell
+        js = set(range(min(n, w // math.gcd(c, w)))) | {n - 1}
+        return max(math.ceil((j * c % w + len(self.block(j))) / w) for j in js)
 
     @property
     def program_batch(self) -> int:
