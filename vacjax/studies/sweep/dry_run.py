@@ -85,10 +85,15 @@ def describe(plan: Plan, calibrate: bool = False) -> str:
     ]
     if calibrate:
         t_c, measured = globals()["calibrate"](plan)
+        # what the calls run: every row of every call, the padding of short slots and calls too
+        rows = plan.n_devices * plan.call_batch
+        run = sum(rows * plan.setups[plan.group_of_cell[call[0][0]]].n_steps
+                  for call in plan.calls(plan.jobs()))
         lines.append(
-            f"time: {inst_steps:.3g} instance-steps ≈ {inst_steps / measured:.1f} s at "
-            f"{measured:.3g} instance-steps/s (measured: one call of 50 steps on this device) + "
-            f"≈ {t_c * len(plan.setups):.0f} s compile ({t_c:.1f} s measured for one program)")
+            f"time: {inst_steps:.3g} instance-steps ({run:.3g} run, padding included) ≈ "
+            f"{run / measured:.1f} s at {measured:.3g} row-steps/s (measured: one call of 50 "
+            f"steps on this device) + ≈ {t_c * len(plan.setups):.0f} s compile ({t_c:.1f} s "
+            "measured for one program)")
     else:
         lines.append(
             f"time: {inst_steps:.3g} instance-steps ≈ {inst_steps / rate:.0f} s at {rate:.2g} "
