@@ -99,6 +99,13 @@ def with_instance_axis(carry: Any, inst: Instance) -> Any:
     return jax.tree.map(leaf, carry, is_leaf=lambda x: isinstance(x, SimState))
 
 
+def init_carry(setup: Setup, plant: plant_lib.Plant, params: Params, inst: Instance):
+    """The scan's carry at t = 0: ``(state, metrics accumulator)`` of one instance, varying
+    with it from vmap's first pass (:func:`with_instance_axis`)."""
+    return with_instance_axis((init_state(setup, plant, params, inst),
+                               init_metrics(plant, setup)), inst)
+
+
 def advance(setup: Setup, plant: plant_lib.Plant, params: Params, inst: Instance, carry):
     """One closed-loop step of one instance: ``(state, metrics accumulator)`` → the same after
     the step, and the step's :class:`Record` — the body of every rollout's scan."""
@@ -121,8 +128,7 @@ def run(setup: Setup, params: Params, inst: Instance,
     fields or None, final state). Pure; jit/vmap/grad it freely (see :func:`rollout` for the
     compiled, batched entry point). ``plant`` defaults to :func:`plant_for` ``(setup)``."""
     plant = plant_for(setup) if plant is None else plant
-    carry = with_instance_axis((init_state(setup, plant, params, inst),
-                                init_metrics(plant, setup)), inst)
+    carry = init_carry(setup, plant, params, inst)
     dec = setup.record_every
     if dec > 0:
         n_outer, rem = divmod(setup.n_steps, dec)

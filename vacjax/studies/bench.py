@@ -405,12 +405,8 @@ def step_cost(model: str, batch: int = 64) -> dict[str, float]:
     cfg, setup, params, inst = build(model, batch, 2)
     plant = rollout.plant_for(setup)
     axes = rollout.all_batched(inst)
-
-    def init(i):
-        return rollout.with_instance_axis(
-            (rollout.init_state(setup, plant, params, i), rollout.init_metrics(plant, setup)), i)
-
-    state, acc = jax.jit(jax.vmap(init, in_axes=(axes,)))(inst)
+    state, acc = jax.jit(jax.vmap(lambda i: rollout.init_carry(setup, plant, params, i),
+                                  in_axes=(axes,)))(inst)
     k = state.k[0]  # the step counter is shared by the batch, as in the loop
 
     def one(k, p, i, carry):
@@ -423,8 +419,8 @@ def step_cost(model: str, batch: int = 64) -> dict[str, float]:
     compiled = compile_progress.compile_program(
         fn, k, params, inst, (state._replace(k=None), acc), key=("step-cost", setup),
         what=f"one closed-loop step ({model}, batch {batch})")
-    cost = compiled.cost_analysis() or {}
-    cost = (cost[0] if cost else {}) if isinstance(cost, (list, tuple)) else cost
+    cost = compiled.cost_analysis() or {}  # None or [] where the backend has none
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     carry = memory.carry_bytes(setup, cfg)
     hist = met.HIST_BINS * np.dtype(plant.dtype).itemsize
     draws = sum(x.nbytes for x in jax.tree.leaves(inst)) / batch
