@@ -2,7 +2,7 @@
 
 * 2 forced CPU devices (``XLA_FLAGS=--xla_force_host_platform_device_count=2``, in a
   subprocess because the flag must be set before JAX starts): the sweep's shard_map splits each
-  call's instances over the devices.
+  call's instances over the devices, each running the one-device loop over the same lanes.
 * 2 local processes under ``jax.distributed`` (multi-controller JAX, one CPU device each): each
   takes every other chunk and writes its own part of the same store.
 
@@ -27,11 +27,11 @@ from vacjax.studies import sweep
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SMALL = ROOT / "sweeps" / "small.toml"
-# Two forced CPU devices run the same per-device program on the same inputs, yet XLA:CPU
-# compiles a 2-device executable with other thread partitioning/fusion, so float32 rounding
-# differs at the ulp level each step; the closed loop carries those differences through the
-# 2000-step horizon (seen: ≤ 2.1e-7 absolute on metrics ~1e-3; 1.5e-4 relative on one instance's
-# pos_rmse of 2.5e-5 m, i.e. 3.6 nm). Allow 1e-3 relative, or 1e-4 of a metric's largest value.
+# The paper's metrics call shards a plain vmap: each device runs a smaller batch than one device
+# would, and XLA:CPU compiles each batch its own way, so float32 rounding differs at the ulp
+# level each step and the closed loop carries it through the horizon (seen: ≤ 2.1e-7 absolute
+# on metrics ~1e-3; 1.5e-4 relative on one instance's pos_rmse of 2.5e-5 m, i.e. 3.6 nm). Allow
+# 1e-3 relative, or 1e-4 of a metric's largest value.
 SHARD_RTOL = 1e-3
 SHARD_ATOL_OF_MAX = 1e-4
 TIMEOUT_S = 400
@@ -82,9 +82,29 @@ def test_two_devices_equal_one(reference, tmp_path):
     assert "2 device(s)" in out
     ds = sweep.open_store(store).load()
     assert ds.attrs["device"].endswith("x2")
-    for m in spec.metrics:
-        _assert_one_device_to_rounding(ds[m].values, ref[m].values, m)
-    np.testing.assert_array_equal(ds["diverged"].values, ref["diverged"].values)
+    # each device runs the one-device loop over the same lanes: for the planar arm the bits
+    # are the same (the 7-DoF arm's chattering cells may still differ in the last bit)
+    for m in [*spec.metrics, "diverged"]:
+        np.testing.assert_array_equal(ds[m].values, ref[m].values, err_msg=m)
+
+
+MEMORY_PROBE = """
+from vacjax.studies import sweep
+import jax
+print(jax.local_device_count(), sweep.available_memory_mb(1.0), sweep.available_memory_mb(1.0, per_device=False))
+"""
+
+
+def test_cpu_devices_share_the_host_memory():
+    """XLA:CPU devices share the host's memory: a sweep sizes each device's chunks and calls
+    from its share, while a whole-batch check (the paper's, tuning's) sees all of it."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    out = subprocess.run([sys.executable, "-c", MEMORY_PROBE], env=env, cwd=ROOT, text=True,
+                         capture_output=True, timeout=TIMEOUT_S)
+    assert out.returncode == 0, out.stderr
+    n, each, whole = out.stdout.split()
+    assert int(n) == 2
+    assert float(each) == pytest.approx(float(whole) / 2, rel=0.05)  # MemAvailable moves a bit
 
 
 def test_two_processes_equal_one(reference, tmp_path):

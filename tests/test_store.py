@@ -161,6 +161,23 @@ def test_program_width_by_backend_arm_and_instances():
     assert sweep.make_plan(small).width == 32
 
 
+def test_every_device_runs_the_one_device_call_on_lanes(small_spec, monkeypatch):
+    """On lanes a call gives each device as many chunks as one device would take, whatever the
+    device count (the per-device loop, and so its bits, is the one-device loop); a backend
+    without lanes spreads the group's chunks over the devices."""
+    import dataclasses
+
+    one = sweep.make_plan(small_spec)
+    assert one.fixed_width and one.units == 8  # the whole 8-chunk group in one call
+    for n in (2, 3, 8):
+        assert sweep.make_plan(small_spec, n_devices=n).units == one.units
+    from vacjax.studies.sweep import plan as plan_mod
+
+    monkeypatch.setattr(plan_mod, "program_width", lambda *a: None)  # a GPU's plan: no lanes
+    assert sweep.make_plan(small_spec, n_devices=2).units == 4
+    assert dataclasses.replace(one, n_devices=2).call_batch == one.call_batch
+
+
 @pytest.mark.parametrize("chunk", [1, 5, 8, 12, 16, 32])
 def test_every_chunk_fits_the_fewest_sub_batches(small_spec, chunk):
     """A slot is as many whole sub-batches as the widest chunk of a cell spans with each

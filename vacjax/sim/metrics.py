@@ -459,6 +459,14 @@ def safe_sqrt(x: jax.Array) -> jax.Array:
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), jnp.zeros_like(x))
 
 
+def per_row(a: jax.Array, n: jax.Array) -> jax.Array:
+    """``a / n[..., None]`` as one division per row by the instance's own count: divided by
+    the broadcast, the per-row metrics of a sweep on two XLA:CPU devices differed from one
+    device's in the last bit (XLA compiles the broadcast's division its own way per program);
+    divided row by row they agree bit for bit (``tests/test_sharding.py``)."""
+    return jnp.stack([a[..., i] / n for i in range(a.shape[-1])], axis=-1)
+
+
 def finalize(acc: Accumulator, diverged: jax.Array, dt: float) -> dict[str, jax.Array]:
     """Named metrics from an accumulator (works on batched accumulators too); NaN for every
     metric of a diverged instance except those in :data:`FAILURE_FIELDS` (module docstring)."""
@@ -493,11 +501,11 @@ def finalize(acc: Accumulator, diverged: jax.Array, dt: float) -> dict[str, jax.
         **(interaction.finalize(acc.coupled, diverged) if acc.coupled is not None
            else {k: jnp.full_like(acc.count, nan) for k in interaction.METRIC_NAMES}),
         "afc_q_margin": jnp.where(jnp.isfinite(acc.q_margin), acc.q_margin, nan),
-        "in_layer_rows": acc.in_layer_rows / n[..., None],
+        "in_layer_rows": per_row(acc.in_layer_rows, n),
         "reachability_violation_rows": jnp.where(
             acc.outside_rows > 0, acc.violations_rows / jnp.maximum(acc.outside_rows, 1.0), 0.0
         ),
-        "gain_conservatism_rows": acc.sum_conserv_rows / n[..., None],
+        "gain_conservatism_rows": per_row(acc.sum_conserv_rows, n),
     }
     # What an instance accumulated before it diverged describes a run that did not finish:
     # reporting it (an early divergence scores vel_rmse ≈ 0) would count a failure as good.

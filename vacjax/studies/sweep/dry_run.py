@@ -78,7 +78,7 @@ def describe(plan: Plan, calibrate: bool = False) -> str:
         f"on {plan.n_devices} device(s), spanning the cells of one program",
         f"memory: ≈ {bpi / 1024:.0f} kB per instance in flight → ≈ "
         f"{bpi * plan.call_batch / 2**20:.0f} MB per device and call (+ ~0.8 GB runtime) of "
-        f"≈ {available_memory_mb(fraction=1.0):.0f} MB available",
+        f"≈ {available_memory_mb(fraction=1.0):.0f} MB available to each",
         f"store: ≤ {store_bytes(plan) / 2**20:.1f} MB on disk (uncompressed float32)",
         *([f"WARNING: the store may not fit the {_free_mb():.0f} MB free here"]
           if store_bytes(plan) / 2**20 > _free_mb() else []),

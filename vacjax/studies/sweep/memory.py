@@ -36,10 +36,11 @@ def bytes_per_instance(setup, cfg) -> int:
     return WORKSPACE_FACTOR * carry_bytes(setup, cfg) + 4096  # + inputs and outputs
 
 
-def available_memory_mb(fraction: float = 0.25) -> float:
+def available_memory_mb(fraction: float = 0.25, per_device: bool = True) -> float:
     """A working-memory budget from what this machine has: ``fraction`` of the first local
     device's free memory (GPU: the allocator's limit minus what is in use; CPU: the kernel's
-    MemAvailable). Falls back to DEFAULT_MEMORY_MB when neither can be read."""
+    MemAvailable, which the process's XLA:CPU devices share — split between them where
+    ``per_device``). Falls back to DEFAULT_MEMORY_MB when neither can be read."""
     import jax
 
     dev = jax.local_devices()[0]
@@ -54,7 +55,8 @@ def available_memory_mb(fraction: float = 0.25) -> float:
         with open("/proc/meminfo") as f:
             for line in f:
                 if line.startswith("MemAvailable:"):
-                    return max(fraction * int(line.split()[1]) / 1024, 64.0)
+                    share = jax.local_device_count() if per_device else 1
+                    return max(fraction * int(line.split()[1]) / 1024 / share, 64.0)
     except OSError:
         pass
     return float(DEFAULT_MEMORY_MB)
@@ -72,7 +74,7 @@ def check_batch_memory(key: str, batch: int, cfg, factor: float = 1.0, setup=Non
     setup = assemble.setup_from_config(cfg, record_every=0) if setup is None else setup
     rows = batch if rows is None else rows
     need = factor * bytes_per_instance(setup, cfg) * rows / 2**20
-    have = available_memory_mb(fraction=1.0)
+    have = available_memory_mb(fraction=1.0, per_device=False)
     if need > have:
         per_call = "" if rows == batch else f" ({rows} instances in one call)"
         raise ConfigError(f"{key} = {batch}: needs ≈ {need:.0f} MB of working memory{per_call}, "

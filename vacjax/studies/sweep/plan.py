@@ -212,9 +212,11 @@ def make_plan(spec: Spec, chunk: int | None = None, memory_mb: float | None = No
                      int(memory_mb * 2**20 // bpi))
     else:
         target = batch
-    # no more chunks per call than the largest group can fill on every device
+    # no more chunks per call than the largest group can fill on every device; on lanes, as
+    # many per device whatever the device count: each device then runs the one-device loop over
+    # sub-batches (XLA compiles a loop by its trip count, which can move a metric's last bit)
     group_chunks = max(int(np.sum(group_of_cell == g)) for g in range(len(setups)))
-    fill = math.ceil(group_chunks * plan.chunks_per_cell / n_dev)
+    fill = math.ceil(group_chunks * plan.chunks_per_cell / (1 if width else n_dev))
     plan.units = max(1, min(math.ceil(target / pb) if batch else target // pb, fill))
     if batch is not None:
         need = bytes_per_instance(setups[0], configs[0]) * plan.call_batch / 2**20
