@@ -136,3 +136,25 @@ def test_cpu_devices_one_per_core_unless_the_user_chose(flags, env, n, status, d
 
 def test_cpu_devices_after_the_backend_started_change_nothing():
     assert _devices_probe("", 3, mode="late") == ("too-late", 1)
+
+
+@pytest.mark.parametrize("flags, env, status, cores, hint", [
+    ("", {}, None, 4, True),
+    ("", {}, None, 1, False),  # one core: nothing idle
+    ("", {}, "applied", 4, False),  # --cpu-devices N
+    ("", {"JAX_NUM_CPU_DEVICES": "1"}, None, 4, False),
+    ("--xla_force_host_platform_device_count=1", {}, None, 4, False),
+])
+def test_a_sweep_on_one_device_of_several_cores_suggests_all_cores(monkeypatch, flags, env,
+                                                                   status, cores, hint):
+    """`vacjax sweep` names `--cpu-devices 0` when it runs one XLA:CPU device with cores idle
+    and the user chose no device count."""
+    from vacjax.studies.sweep import command
+
+    monkeypatch.setenv("XLA_FLAGS", flags)
+    monkeypatch.delenv("JAX_NUM_CPU_DEVICES", raising=False)
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.setattr(xla_flags, "devices_status", status)
+    monkeypatch.setattr(xla_flags, "host_cores", lambda: cores)
+    assert command.idle_cores() is hint

@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import pathlib
 import sys
 from typing import Sequence
+
+from vacjax import xla_flags
 
 from .dry_run import describe
 from .metadata import _open_attrs, describe_husk, spec_of_store
@@ -52,6 +55,17 @@ def _isclose(x, v: str) -> bool:
         return math.isclose(float(x), float(v), rel_tol=1e-9)
     except ValueError:
         return False
+
+
+def idle_cores() -> bool:
+    """Whether this sweep runs on one XLA:CPU device of several cores with no device count of
+    the user's own (``--cpu-devices``, ``XLA_FLAGS``, ``JAX_NUM_CPU_DEVICES``)."""
+    import jax
+
+    user = (xla_flags.devices_status is not None or os.environ.get("JAX_NUM_CPU_DEVICES")
+            or xla_flags.DEVICES_FLAG in os.environ.get("XLA_FLAGS", ""))
+    return (not user and jax.default_backend() == "cpu" and jax.local_device_count() == 1
+            and xla_flags.host_cores() > 1)
 
 
 def init_distributed(args) -> tuple[int, int]:
@@ -173,6 +187,10 @@ def main(args) -> int:
 
     print(f"vacjax sweep {spec.name}: {spec.n_cells} cells × {spec.instances} instances on "
           f"{provenance.device()} (process {pid}/{nproc}) → {args.out}", file=sys.stderr)
+    if nproc == 1 and idle_cores():
+        print(f"  one XLA:CPU device of {xla_flags.host_cores()} cores: `vacjax --cpu-devices 0 "
+              "sweep …` runs one device per core (~2× on two cores; a store is resumed under "
+              "the device count it was begun with)", file=sys.stderr)
     info = run_sweep(spec, args.out, chunk=args.chunk, memory_mb=args.memory_budget,
                      batch=args.batch, cells=cells,
                      fail_after_chunks=args.fail_after_chunks, progress=not args.no_progress,
