@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import re
 import shutil
 import signal
 import subprocess
@@ -122,15 +123,19 @@ def test_renamed_spec_file_resumes(small_spec, small_store, tmp_path):
     assert sweep.run_sweep(spec, store, progress=False)["chunks_written"] == 0
 
 
-def test_resume_under_another_fingerprint_is_refused(small_spec, small_store, tmp_path):
+@pytest.mark.parametrize("key, value", [("jax", "0.0.1"), ("cpu", "x86_64 Other CPU (features 0)")])
+def test_resume_under_another_fingerprint_is_refused(small_spec, small_store, tmp_path, key,
+                                                      value):
+    """Another JAX, or another processor (XLA:CPU compiles for the host's instruction set)."""
     store = tmp_path / "s.zarr"
     shutil.copytree(small_store, store)
     attrs = json.loads((store / ".zattrs").read_text())
     fp = json.loads(attrs["fingerprint"])
-    fp["jax"] = "0.0.1"
+    assert fp[key] and fp[key] != value
+    fp[key] = value
     attrs["fingerprint"] = json.dumps(fp)
     (store / ".zattrs").write_text(json.dumps(attrs))
-    with pytest.raises(sweep.SweepError, match=r"another setup \(jax '0.0.1'"):
+    with pytest.raises(sweep.SweepError, match=rf"another setup \({key} '{re.escape(value)}'"):
         sweep.run_sweep(small_spec, store, progress=False)
     assert sweep.run_sweep(small_spec, store, progress=False, force_resume=True)["chunks_written"] == 0
 

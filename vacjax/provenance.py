@@ -4,6 +4,7 @@ command."""
 from __future__ import annotations
 
 import functools
+import hashlib
 import importlib.metadata
 import os
 import pathlib
@@ -38,6 +39,29 @@ def device() -> str:
     return f"{d.platform}:{kind} x{jax.device_count()}"
 
 
+def host_cpu() -> str:
+    """The host processor as XLA:CPU sees it: machine, model name and a digest of its feature
+    flags. XLA:CPU compiles for the host's instruction set, so the same program can round
+    differently on another processor (the paper's metrics differ in their last bits between two
+    x86-64 hosts)."""
+    model, flags = "", ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key == "model name" and not model:
+                    model = value.strip()
+                elif key in ("flags", "Features") and not flags:
+                    flags = " ".join(sorted(value.split()))
+                if model and flags:
+                    break
+    except OSError:
+        pass
+    digest = hashlib.sha256(flags.encode()).hexdigest()[:12] if flags else "?"
+    return f"{platform.machine()} {model or platform.processor() or '?'} (features {digest})"
+
+
 def git_commit() -> dict[str, object] | None:
     """``{"commit": sha, "dirty": bool}`` of the checkout the package runs from, or None when it
     is not a git checkout (an installed wheel) or git is unavailable. ``dirty``: tracked files
@@ -61,7 +85,8 @@ def provenance() -> dict[str, object]:
     from vacjax import xla_flags
 
     return {"versions": versions(), "git": git_commit(), "device": device(),
-            "host": platform.node(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "host": platform.node(), "cpu": host_cpu(),
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "xla_cpu_fusion_emitters_off": xla_flags.status}
 
 

@@ -1,5 +1,6 @@
 """The fingerprint of a store: what determines its bits besides the spec (resolved configs,
-sources, versions, device, dynamics path, chunk and program sizes, XLA flags)."""
+sources, versions, device — on a CPU its processor too —, dynamics path, chunk and program
+sizes, XLA flags)."""
 
 from __future__ import annotations
 
@@ -14,15 +15,15 @@ from .plan import Plan
 # Fields of the fingerprint that determine a store's bits; a resume under other values would
 # mix differently computed chunks. The rest of the fingerprint is recorded for provenance.
 FINGERPRINT_KEYS = ("spec", "config", "vacjax_source", "jax", "jaxlib", "mujoco",
-                    "mujoco-mjx", "device", "x64", "dynamics", "chunk", "width", "lanes",
+                    "mujoco-mjx", "device", "cpu", "x64", "dynamics", "chunk", "width", "lanes",
                     "xla_flags")
 
 
 def fingerprint(plan: Plan) -> dict:
     """What determines the bits of a store besides the spec: the resolved config of every cell
     (so a changed default shows), the package sources, the JAX / MuJoCo versions, the device
-    kind, float width, the dynamics path of each model, the chunk and program sizes and the
-    XLA flags."""
+    kind (and on a CPU the processor), float width, the dynamics path of each model, the chunk
+    and program sizes and the XLA flags."""
     import jax
 
     from vacjax import provenance
@@ -42,6 +43,8 @@ def fingerprint(plan: Plan) -> dict:
         "jax": v.get("jax", ""), "jaxlib": v.get("jaxlib", ""),
         "mujoco": v.get("mujoco", ""), "mujoco-mjx": v.get("mujoco-mjx", ""),
         "device": f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)}",
+        # XLA:CPU compiles for the host's instruction set: another processor, other rounding
+        "cpu": provenance.host_cpu() if dev.platform == "cpu" else None,
         "x64": bool(jax.config.jax_enable_x64),
         "dynamics": paths,
         "chunk": plan.chunk,
