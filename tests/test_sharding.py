@@ -91,7 +91,8 @@ def test_two_devices_equal_one(reference, tmp_path):
 MEMORY_PROBE = """
 from vacjax.studies import sweep
 import jax
-print(jax.local_device_count(), sweep.available_memory_mb(1.0), sweep.available_memory_mb(1.0, per_device=False))
+print(jax.local_device_count(), sweep.available_memory_mb(1.0),
+      sweep.available_memory_mb(1.0, per_device=False))
 """
 
 
