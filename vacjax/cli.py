@@ -50,8 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="XLA:CPU devices to shard the batch of a sweep, the paper's "
                              "metrics runs or the benchmark over "
                              "(0: one per core; ~2x the throughput of one device on 2 cores; "
-                             "results agree with one device to float32 rounding, not bit for "
-                             "bit; a count in XLA_FLAGS or JAX_NUM_CPU_DEVICES wins) "
+                             "a planar sweep keeps one device's bits, other runs agree to "
+                             "float32 rounding; a count in XLA_FLAGS or JAX_NUM_CPU_DEVICES "
+                             "wins) "
                              "(default: 1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMAND_MODULES:

@@ -39,6 +39,7 @@ def device() -> str:
     return f"{d.platform}:{kind} x{jax.device_count()}"
 
 
+@functools.lru_cache(maxsize=None)
 def host_cpu() -> str:
     """The host processor as XLA:CPU sees it: machine, model name and a digest of its feature
     flags. XLA:CPU compiles for the host's instruction set, so the same program can round

@@ -129,6 +129,13 @@ def host_cores() -> int:
         return os.cpu_count() or 1
 
 
+def user_device_count() -> bool:
+    """Whether the environment sets the XLA:CPU device count itself (``XLA_FLAGS`` or
+    ``JAX_NUM_CPU_DEVICES``): vacjax then leaves it as it is."""
+    return bool(_USER_DEVICES.search(os.environ.get("XLA_FLAGS", ""))
+                or os.environ.get("JAX_NUM_CPU_DEVICES"))
+
+
 def apply_cpu_devices(n: int | None = None) -> str:
     """Give XLA:CPU ``n`` devices (default: one per core) by appending
     ``--xla_force_host_platform_device_count=n`` to ``XLA_FLAGS``; returns (and stores in
@@ -138,16 +145,17 @@ def apply_cpu_devices(n: int | None = None) -> str:
     threads split each small fusion), while the batch sharded over one device per core keeps
     every core busy (``gen3_planar3``, batch 4096, 2-core CPU: 1.33–1.39 M → 2.84 M steps/s).
     The sweeps, the paper's metrics calls and the benchmark shard their batch over the local
-    devices. A sharded program's results agree with one device's to float32 rounding (XLA:CPU
-    partitions the program's threads differently), not bit for bit, so it is a choice and not
-    the default (a sweep store's fingerprint holds ``XLA_FLAGS``: a resume under another count
-    is refused, as under any other flag). A count of the user's own (``XLA_FLAGS`` or
+    devices. A planar sweep gives one device's bits (every device runs the one-device loop over
+    the same lanes); a 7-DoF sweep, the paper's metrics calls and a tuning batch agree with one
+    device's to float32 rounding only, so it is a choice and not the default (a sweep store's
+    fingerprint holds ``XLA_FLAGS``: a resume under another count is refused, as under any
+    other flag). A count of the user's own (``XLA_FLAGS`` or
     ``JAX_NUM_CPU_DEVICES``) is never touched, nor one that comes after a backend started; GPU
     and TPU runs are unaffected."""
     global devices_status
     flags = os.environ.get("XLA_FLAGS", "")
     n = host_cores() if n is None else n
-    if _USER_DEVICES.search(flags) or os.environ.get("JAX_NUM_CPU_DEVICES"):
+    if user_device_count():
         devices_status = "user"
     elif n <= 1:
         devices_status = "one-core"

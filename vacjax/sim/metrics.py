@@ -472,6 +472,8 @@ def finalize(acc: Accumulator, diverged: jax.Array, dt: float) -> dict[str, jax.
     metric of a diverged instance except those in :data:`FAILURE_FIELDS` (module docstring)."""
     n = jnp.maximum(acc.count, 1.0)
     T = n * dt
+    # by the broadcast, unlike per_row: divided row by row, chatter_hf's last bit depended on
+    # whether a sweep call held one sub-batch of lanes or several
     var_u = acc.sum_u2 - acc.sum_u**2 / n[..., None]
     hf = jnp.sum(acc.sum_hp2, axis=-1) / jnp.maximum(jnp.sum(var_u, axis=-1), 1e-30)
     nan = jnp.nan

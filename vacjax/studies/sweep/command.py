@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import pathlib
 import sys
 from typing import Sequence
@@ -62,9 +61,8 @@ def idle_cores() -> bool:
     the user's own (``--cpu-devices``, ``XLA_FLAGS``, ``JAX_NUM_CPU_DEVICES``)."""
     import jax
 
-    user = (xla_flags.devices_status is not None or os.environ.get("JAX_NUM_CPU_DEVICES")
-            or xla_flags.DEVICES_FLAG in os.environ.get("XLA_FLAGS", ""))
-    return (not user and jax.default_backend() == "cpu" and jax.local_device_count() == 1
+    chosen = xla_flags.devices_status is not None or xla_flags.user_device_count()
+    return (not chosen and jax.default_backend() == "cpu" and jax.local_device_count() == 1
             and xla_flags.host_cores() > 1)
 
 
