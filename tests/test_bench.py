@@ -165,6 +165,64 @@ def test_roofline_reports_cost_bandwidth_and_the_ceilings_they_imply(roofline_ru
     assert r["ceiling_state_traffic_steps_per_s"] == pytest.approx(bw / r["state_bytes"])
     assert r["achieved_flops_per_s"] == pytest.approx(rate * r["flops"])
     assert r["achieved_xla_bytes_per_s"] == pytest.approx(rate * r["bytes_accessed"])
+    assert r["kernels"] >= 1
+    assert r["step_s"] == pytest.approx(r["batch"] / rate)
+    assert r["step_s_per_kernel"] == pytest.approx(r["step_s"] / r["kernels"])
+
+
+HLO = """HloModule m, is_scheduled=true
+
+%fused (p: f32[8]) -> f32[8] {
+  %p = f32[8]{0} parameter(0)
+  ROOT %s = f32[8]{0} sine(%p)
+}
+
+%body (t: (s32[], f32[8])) -> (s32[], f32[8]) {
+  %t = (s32[], f32[8]{0}) parameter(0)
+  %i = s32[] get-tuple-element(%t), index=0
+  %x = f32[8]{0} get-tuple-element(%t), index=1
+  %f = f32[8]{0} fusion(%x), kind=kLoop, calls=%fused
+  %c = f32[8]{0} copy(%f)
+  ROOT %r = (s32[], f32[8]{0}) tuple(%i, %c)
+}
+
+%cond (t: (s32[], f32[8])) -> pred[] {
+  %t = (s32[], f32[8]{0}) parameter(0)
+  %i = s32[] get-tuple-element(%t), index=0
+  %n = s32[] constant(10)
+  ROOT %lt = pred[] compare(%i, %n), direction=LT
+}
+
+%yes (x: f32[8]) -> f32[8] {
+  %x = f32[8]{0} parameter(0)
+  ROOT %e = f32[8]{0} exponential(%x)
+}
+
+%no (x: f32[8]) -> f32[8] {
+  %x = f32[8]{0} parameter(0)
+  %b = f32[8]{0} bitcast(%x)
+  ROOT %n = f32[8]{0} negate(%b)
+}
+
+ENTRY %main (x: f32[8], k: s32[]) -> f32[8] {
+  %x = f32[8]{0} parameter(0)
+  %k = s32[] parameter(1)
+  %z = s32[] constant(0)
+  %t = (s32[], f32[8]{0}) tuple(%z, %x)
+  %w = (s32[], f32[8]{0}) while(%t), condition=%cond, body=%body
+  %y = f32[8]{0} get-tuple-element(%w), index=1
+  ROOT %out = f32[8]{0} conditional(%k, %y, %y), branch_computations={%yes, %no}
+}
+"""
+
+
+def test_kernel_count_reads_loops_and_branches_once():
+    """The entry's work, a loop's body (fusion and copy) and condition (compare) and each
+    branch once; views, constants and tuples launch nothing, and a fusion's inside is not
+    counted."""
+    assert bench.kernel_count(HLO) == 2 + 1 + 1 + 1
+    assert bench.kernel_count(HLO.replace("conditional(%k, %y, %y), branch_computations="
+                                          "{%yes, %no}", "negate(%y)")) == 2 + 1 + 1
 
 
 def test_step_cost_is_per_instance(roofline_run):

@@ -385,6 +385,47 @@ HORIZON_COLUMNS = (("steps", "steps"),) + tuple(c for c in SCALE_COLUMNS if c[0]
 SECTOR_BYTES = 32  # smallest memory transaction of a GPU (a CPU moves 64-byte lines)
 
 
+# HLO instructions that launch no kernel of their own (views, constants and the program's plumbing)
+_NO_KERNEL = frozenset({"parameter", "constant", "tuple", "get-tuple-element", "bitcast",
+                        "after-all", "partition-id", "replica-id", "opt-barrier"})
+
+
+def kernel_count(hlo_text: str) -> int:
+    """Kernels one run of a compiled program launches, from its optimised HLO text: the entry
+    computation's instructions that do work (a fusion is one kernel), with a ``while`` loop's
+    body and condition and each ``conditional`` branch counted once. On a GPU each is a launch
+    of its own, so the count times a launch's few microseconds bounds a step from below."""
+    bodies: dict[str, list[str]] = {}
+    name = None
+    for line in hlo_text.splitlines():
+        head = re.match(r"(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$", line)
+        if head and not line.startswith(" "):
+            name = "ENTRY" if line.startswith("ENTRY") else head.group(1)
+            bodies[name] = []
+        elif line.startswith("}"):
+            name = None
+        elif name is not None and " = " in line:
+            bodies[name].append(line)
+
+    def count(comp: str, seen: frozenset) -> int:
+        n = 0
+        for line in bodies.get(comp, []):
+            rhs = line.split(" = ", 1)[1]
+            op = re.search(r"(?:^|[\s}])([a-z][a-z0-9\-]*)\(", rhs)
+            op = op.group(1) if op else ""
+            if op in ("while", "conditional", "call"):
+                called = re.findall(r"(?:body|condition|to_apply|true_computation|"
+                                    r"false_computation)=%?([\w.\-]+)", rhs)
+                called += re.findall(r"%([\w.\-]+)", rhs.split("branch_computations=", 1)[1]
+                                     .split("}", 1)[0]) if "branch_computations=" in rhs else []
+                n += sum(count(c, seen | {comp}) for c in called if c not in seen)
+            elif op and op not in _NO_KERNEL:
+                n += 1
+        return n
+
+    return count("ENTRY", frozenset())
+
+
 def step_cost(model: str, batch: int = 64) -> dict[str, float]:
     """XLA's cost analysis of one closed-loop step of the benchmark's law, per instance: the
     scan's body (:func:`vacjax.sim.rollout.advance`) compiled as a program of its own, its
@@ -421,6 +462,7 @@ def step_cost(model: str, batch: int = 64) -> dict[str, float]:
         what=f"one closed-loop step ({model}, batch {batch})")
     cost = compiled.cost_analysis() or {}  # None or [] where the backend has none
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    kernels = kernel_count(compiled.as_text())
     carry = memory.carry_bytes(setup, cfg)
     hist = met.HIST_BINS * np.dtype(plant.dtype).itemsize
     draws = sum(x.nbytes for x in jax.tree.leaves(inst)) / batch
@@ -430,6 +472,7 @@ def step_cost(model: str, batch: int = 64) -> dict[str, float]:
             "flops": float(cost.get("flops", 0.0)) / batch,
             "transcendentals": float(cost.get("transcendentals", 0.0)) / batch,
             "bytes_accessed": float(cost.get("bytes accessed", 0.0)) / batch,
+            "kernels": float(kernels),
             "carry_bytes": float(carry), "histogram_bytes": float(hist),
             "state_bytes": 2.0 * (carry - hist) + 2.0 * SECTOR_BYTES}
 
@@ -469,6 +512,8 @@ def roofline(model: str, batch: int, steps: int, repeat: int = 3,
             "ceiling_xla_traffic_steps_per_s": (bw / cost["bytes_accessed"]
                                                 if cost["bytes_accessed"] > 0 else None),
             "ceiling_state_traffic_steps_per_s": bw / cost["state_bytes"],
+            # one step of the whole batch, and what it leaves each kernel launch
+            "step_s": batch / rate, "step_s_per_kernel": batch / rate / max(cost["kernels"], 1),
             "achieved_flops_per_s": rate * cost["flops"],
             "achieved_xla_bytes_per_s": rate * cost["bytes_accessed"]}
 
@@ -477,7 +522,7 @@ def format_roofline(r: dict[str, Any]) -> str:
     si = lambda v: re.sub(r"([kMG])$", r" \1", _fmt(None if v is None else float(v)))  # noqa: E731
     cost = (f"one closed-loop step of {r['model']} (XLA's cost analysis, per instance): "
             f"{r['flops']:.0f} flop, {r['transcendentals']:.0f} transcendentals, "
-            f"{r['bytes_accessed']:.0f} B accessed by its kernels; state floor "
+            f"{r['bytes_accessed']:.0f} B accessed by its {r['kernels']:.0f} kernels; state floor "
             f"{r['state_bytes']:.0f} B (carry {r['carry_bytes'] - r['histogram_bytes']:.0f} B "
             "read and written + one histogram bin)")
     memory = (f"memory bandwidth (y = x + 1): {r['bandwidth_bytes_per_s'] / 1e9:.1f} GB/s; the "
@@ -488,7 +533,8 @@ def format_roofline(r: dict[str, Any]) -> str:
                 f"{si(r['closed_loop_steps_per_s'])} steps/s = "
                 f"{r['achieved_flops_per_s'] / 1e9:.1f} GFLOP/s, "
                 f"{r['achieved_xla_bytes_per_s'] / 1e9:.1f} GB/s of the kernels' traffic "
-                f"({share:.0f} % of the bandwidth)")
+                f"({share:.0f} % of the bandwidth); one step of the batch "
+                f"{r['step_s'] * 1e6:.0f} µs, {r['step_s_per_kernel'] * 1e6:.2f} µs per kernel")
     ceilings = (f"ceilings at this bandwidth: {si(r['ceiling_xla_traffic_steps_per_s'])} steps/s "
                 f"with the kernels' traffic, {si(r['ceiling_state_traffic_steps_per_s'])} with "
                 "the state's alone")
