@@ -18,10 +18,10 @@ batch × steps / run time, measured after a warm-up call and ``block_until_ready
 Compile time (first call − steady call for (b); ``lower().compile()`` for (a)) and peak RSS are
 reported separately, with the device, date and versions. ``--scale`` prints throughput against
 batch size and horizon; ``--compile-cache`` measures first-run vs cached compile through the
-persistent compilation cache in fresh processes; ``--roofline`` sets XLA's flops and bytes of one
-step against the device's measured memory bandwidth (what bounds the step). The reference (c)
-and peer (d) run float64 and noise-free; ``tests/test_reference.py`` checks they compute
-vacjax's trajectory.
+persistent compilation cache in fresh processes; ``--roofline`` sets XLA's flops, bytes and
+kernel count of one step against the device's measured memory bandwidth (what bounds the step).
+The reference (c) and peer (d) run float64 and noise-free; ``tests/test_reference.py`` checks
+they compute vacjax's trajectory.
 """
 
 from __future__ import annotations
@@ -623,8 +623,9 @@ def register(sub) -> None:
                    help="time the arm-impedance human and the surface against the force curve "
                         "(per-step cost ratio) instead")
     p.add_argument("--roofline", action="store_true",
-                   help="what bounds the step: XLA's flops and bytes per instance-step against "
-                        "the device's memory bandwidth and (b) at the largest --batch instead")
+                   help="what bounds the step: XLA's flops, bytes and kernels per instance-step "
+                        "against the device's memory bandwidth and (b) at the largest --batch "
+                        "instead")
     p.add_argument("--quiet", action="store_true", help="no table on stdout")
     p.set_defaults(func=main)
 
