@@ -193,6 +193,11 @@ HLO = """HloModule m, is_scheduled=true
   ROOT %lt = pred[] compare(%i, %n), direction=LT
 }
 
+%loop (t: (s32[], f32[8])) -> (s32[], f32[8]) {
+  %t = (s32[], f32[8]{0}) parameter(0)
+  ROOT %w = (s32[], f32[8]{0}) while(%t), condition=%cond, body=%body
+}
+
 %yes (x: f32[8]) -> f32[8] {
   %x = f32[8]{0} parameter(0)
   ROOT %e = f32[8]{0} exponential(%x)
@@ -209,7 +214,7 @@ ENTRY %main (x: f32[8], k: s32[]) -> f32[8] {
   %k = s32[] parameter(1)
   %z = s32[] constant(0)
   %t = (s32[], f32[8]{0}) tuple(%z, %x)
-  %w = (s32[], f32[8]{0}) while(%t), condition=%cond, body=%body
+  %w = (s32[], f32[8]{0}) call(%t), to_apply=%loop
   %y = f32[8]{0} get-tuple-element(%w), index=1
   ROOT %out = f32[8]{0} conditional(%k, %y, %y), branch_computations={%yes, %no}
 }
@@ -217,9 +222,9 @@ ENTRY %main (x: f32[8], k: s32[]) -> f32[8] {
 
 
 def test_kernel_count_reads_loops_and_branches_once():
-    """The entry's work, a loop's body (fusion and copy) and condition (compare) and each
-    branch once; views, constants and tuples launch nothing, and a fusion's inside is not
-    counted."""
+    """The entry's work, what a call holds — a loop's body (fusion and copy) and condition
+    (compare), once — and each branch once; views, constants and tuples launch nothing, and a
+    fusion's inside is not counted."""
     assert bench.kernel_count(HLO) == 2 + 1 + 1 + 1
     assert bench.kernel_count(HLO.replace("conditional(%k, %y, %y), branch_computations="
                                           "{%yes, %no}", "negate(%y)")) == 2 + 1 + 1

@@ -392,9 +392,10 @@ _NO_KERNEL = frozenset({"parameter", "constant", "tuple", "get-tuple-element", "
 
 def kernel_count(hlo_text: str) -> int:
     """Kernels one run of a compiled program launches, from its optimised HLO text: the entry
-    computation's instructions that do work (a fusion is one kernel), with a ``while`` loop's
-    body and condition and each ``conditional`` branch counted once. On a GPU each is a launch
-    of its own, so the count times a launch's few microseconds bounds a step from below."""
+    computation's instructions that do work (a fusion is one kernel), with what a ``call``
+    holds, a ``while`` loop's body and condition once and each ``conditional`` branch as if
+    taken. On a GPU each is a launch of its own, so the count times a launch's few
+    microseconds is what launching alone costs one step of the batch."""
     bodies: dict[str, list[str]] = {}
     name = None
     for line in hlo_text.splitlines():
@@ -434,8 +435,9 @@ def step_cost(model: str, batch: int = 64) -> dict[str, float]:
     the intermediates between them included) and ``state_bytes``: the traffic no implementation
     avoids — the carry without its histogram read and written once, and one histogram bin's
     sector each way (the per-instance draws and a row's parameters that a step reads come on
-    top). A branch of the step (the AFC margin's sample every tenth step) counts as taken; a
-    backend without a cost analysis gives zeros."""
+    top). ``kernels``: what one step of the whole batch launches (:func:`kernel_count`). A
+    branch of the step (the AFC margin's sample every tenth step) counts as taken; a backend
+    without a cost analysis gives zeros."""
     import jax
 
     from vacjax import compile_progress
@@ -623,9 +625,9 @@ def register(sub) -> None:
                    help="time the arm-impedance human and the surface against the force curve "
                         "(per-step cost ratio) instead")
     p.add_argument("--roofline", action="store_true",
-                   help="what bounds the step: XLA's flops, bytes and kernels per instance-step "
-                        "against the device's memory bandwidth and (b) at the largest --batch "
-                        "instead")
+                   help="what bounds the step: XLA's flops and bytes per instance-step and "
+                        "kernels per step against the device's memory bandwidth and (b) at the "
+                        "largest --batch instead")
     p.add_argument("--quiet", action="store_true", help="no table on stdout")
     p.set_defaults(func=main)
 
