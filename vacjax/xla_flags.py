@@ -129,7 +129,7 @@ def host_cores() -> int:
         return os.cpu_count() or 1
 
 
-def user_device_count() -> bool:
+def user_sets_device_count() -> bool:
     """Whether the environment sets the XLA:CPU device count itself (``XLA_FLAGS`` or
     ``JAX_NUM_CPU_DEVICES``): vacjax then leaves it as it is."""
     return bool(_USER_DEVICES.search(os.environ.get("XLA_FLAGS", ""))
@@ -155,7 +155,7 @@ def apply_cpu_devices(n: int | None = None) -> str:
     global devices_status
     flags = os.environ.get("XLA_FLAGS", "")
     n = host_cores() if n is None else n
-    if user_device_count():
+    if user_sets_device_count():
         devices_status = "user"
     elif n <= 1:
         devices_status = "one-core"

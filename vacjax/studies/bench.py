@@ -399,14 +399,14 @@ def kernel_count(hlo_text: str) -> int:
     bodies: dict[str, list[str]] = {}
     name = None
     for line in hlo_text.splitlines():
-        head = re.match(r"(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$", line)
-        if head and not line.startswith(" "):
-            name = "ENTRY" if line.startswith("ENTRY") else head.group(1)
-            bodies[name] = []
+        if line.startswith(" "):
+            if name is not None and " = " in line:
+                bodies[name].append(line)
         elif line.startswith("}"):
             name = None
-        elif name is not None and " = " in line:
-            bodies[name].append(line)
+        elif head := re.match(r"(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$", line):
+            name = "ENTRY" if line.startswith("ENTRY") else head.group(1)
+            bodies[name] = []
 
     def count(comp: str, seen: frozenset) -> int:
         n = 0

@@ -61,7 +61,7 @@ def idle_cores() -> bool:
     the user's own (``--cpu-devices``, ``XLA_FLAGS``, ``JAX_NUM_CPU_DEVICES``)."""
     import jax
 
-    chosen = xla_flags.devices_status is not None or xla_flags.user_device_count()
+    chosen = xla_flags.devices_status is not None or xla_flags.user_sets_device_count()
     return (not chosen and jax.default_backend() == "cpu" and jax.local_device_count() == 1
             and xla_flags.host_cores() > 1)
 
