@@ -1,5 +1,6 @@
-"""The XLA:CPU fusion-emitter setting: in effect after ``import vacjax`` in a fresh interpreter,
-never over a user's own choice, and reported when it came too late.
+"""vacjax's XLA:CPU settings (fusion emitters off, no YNNPACK library fusions): in effect after
+``import vacjax`` in a fresh interpreter, never over a user's own choice, and reported when they
+came too late.
 
 Each check runs in a subprocess (XLA reads XLA_FLAGS once per process) and reads the
 ``*.debug_options`` file XLA dumps for a compiled program: the options actually in effect, not
@@ -27,8 +28,12 @@ if sys.argv[1] == "late":
 import vacjax
 import jax, jax.numpy as jnp
 jax.jit(lambda x: jnp.sin(x) * 2.0).lower(jnp.ones(8)).compile()
+# a force profile's knot sum: jaxlib 0.10 makes this reduce a YNNPACK fusion by default
+x, w = jnp.ones((4096, 15, 3)), jnp.ones((4096, 15))
+hlo = jax.jit(lambda x, w: jnp.sum(w[:, :, None] * x, axis=1)).lower(x, w).compile().as_text()
 from vacjax import xla_flags
 print("STATUS", xla_flags.status)
+print("YNN", xla_flags.statuses.get(xla_flags.YNN_FLAG), hlo.count("__ynn"))
 """
 
 
@@ -43,6 +48,9 @@ def _probe(tmp_path, xla_flags_env: str, mode: str = "fresh"):
     status = [ln.split()[1] for ln in r.stdout.splitlines() if ln.startswith("STATUS")][0]
     options = "".join(p.read_text() for p in dump.glob("*.debug_options"))
     assert options, "XLA dumped no debug options"
+    if mode == "ynn":
+        ynn = [ln.split()[1:] for ln in r.stdout.splitlines() if ln.startswith("YNN")][0]
+        return ynn[0], int(ynn[1])
     return status, options, r.stderr
 
 
@@ -80,21 +88,47 @@ def test_started_backend_is_reported(tmp_path):
     assert f"{xla_flags.FLAG}: false" not in options
 
 
+needs_ynn_flag = pytest.mark.skipif(not xla_flags.flag_known(xla_flags.YNN_FLAG),
+                                    reason="this jaxlib does not know the YNNPACK flag")
+
+
+@needs_ynn_flag
+def test_no_ynnpack_fusions_by_default_and_the_users_choice_wins(tmp_path):
+    assert _probe(tmp_path / "default", "", mode="ynn") == ("applied", 0)
+    status, fusions = _probe(tmp_path / "user", f"--{xla_flags.YNN_FLAG}=reduce", mode="ynn")
+    assert status == "user" and fusions > 0  # the reduce is YNNPACK's again
+
+
+def _apply_here(monkeypatch, flags: str) -> dict[str, str]:
+    """apply() in this process, as if no backend had started, without keeping what it did."""
+    for name in ("status", "statuses", "_warned"):
+        monkeypatch.setattr(xla_flags, name, getattr(xla_flags, name))
+    monkeypatch.setattr(xla_flags, "statuses", {})
+    monkeypatch.setattr(xla_flags, "backend_started", lambda: False)
+    monkeypatch.setenv("XLA_FLAGS", flags)
+    return xla_flags.apply()
+
+
 def test_user_setting_is_recognised_in_every_spelling(monkeypatch):
-    monkeypatch.setattr(xla_flags, "status", xla_flags.status)
-    for flags in (f"--{xla_flags.FLAG}", f"--{xla_flags.FLAG}=true", f"-x --{xla_flags.FLAG}=0"):
-        monkeypatch.setenv("XLA_FLAGS", flags)
-        assert xla_flags.apply() == "user"
-        assert os.environ["XLA_FLAGS"] == flags
-    monkeypatch.setenv("XLA_FLAGS", f"--{xla_flags.FLAG}_other=1")
-    assert xla_flags._USER_SET.search(os.environ["XLA_FLAGS"]) is None
+    monkeypatch.setattr(xla_flags, "flag_known", lambda flag=None: True)
+    for flag, value in xla_flags.DEFAULTS:
+        for flags in (f"--{flag}", f"--{flag}=true", f"-x --{flag}=0", f"--{flag}= -y"):
+            found = _apply_here(monkeypatch, flags)
+            assert found[flag] == "user"
+            others = [f"--{f}={v}" for f, v in xla_flags.DEFAULTS if f != flag]
+            assert os.environ["XLA_FLAGS"] == " ".join([flags] + others)
+        assert not xla_flags._user_sets(flag, f"--{flag}_other=1 --x{flag}=1")
+    assert _apply_here(monkeypatch, "") == {f: "applied" for f, _ in xla_flags.DEFAULTS}
+    assert os.environ["XLA_FLAGS"] == " ".join(f"--{f}={v}" for f, v in xla_flags.DEFAULTS)
 
 
 def test_unknown_flag_is_never_added(monkeypatch):
-    monkeypatch.setattr(xla_flags, "status", xla_flags.status)
-    monkeypatch.setattr(xla_flags, "flag_known", lambda: False)
-    monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/nowhere")
-    assert xla_flags.apply() == "unsupported"
+    monkeypatch.setattr(xla_flags, "flag_known", lambda flag=None: flag == xla_flags.FLAG)
+    found = _apply_here(monkeypatch, "--xla_dump_to=/nowhere")
+    assert found == {xla_flags.FLAG: "applied", xla_flags.YNN_FLAG: "unsupported"}
+    assert os.environ["XLA_FLAGS"] == f"--xla_dump_to=/nowhere {xla_flags.SETTING}"
+    monkeypatch.setattr(xla_flags, "flag_known", lambda flag=None: False)
+    assert set(_apply_here(monkeypatch, "--xla_dump_to=/nowhere").values()) == {"unsupported"}
     assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/nowhere"
 
 

@@ -11,9 +11,9 @@ Quickstart::
 from vacjax import lazy as _lazy
 from vacjax import xla_flags as _xla_flags
 
-# XLA:CPU's fusion emitters make vacjax's 7-DoF programs thousands of times slower; the flag that
-# turns them off must be in XLA_FLAGS before the first backend starts (see vacjax/xla_flags.py
-# for when it is and is not added).
+# XLA:CPU's fusion emitters make vacjax's 7-DoF programs thousands of times slower, and its
+# YNNPACK reductions slow the planar step by a quarter; the flags that turn them off must be in
+# XLA_FLAGS before the first backend starts (see vacjax/xla_flags.py for when they are added).
 _xla_flags.apply()
 
 __version__ = "0.1.0"

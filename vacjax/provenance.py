@@ -88,7 +88,8 @@ def provenance() -> dict[str, object]:
     return {"versions": versions(), "git": git_commit(), "device": device(),
             "host": platform.node(), "cpu": host_cpu(),
             "xla_flags": os.environ.get("XLA_FLAGS", ""),
-            "xla_cpu_fusion_emitters_off": xla_flags.status}
+            "xla_cpu_fusion_emitters_off": xla_flags.status,
+            "xla_cpu_defaults": dict(xla_flags.statuses)}
 
 
 def default_cache_dir() -> pathlib.Path:

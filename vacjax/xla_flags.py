@@ -1,25 +1,33 @@
-"""XLA:CPU's fusion emitters, off by default (``--xla_cpu_use_fusion_emitters=false``).
+"""XLA:CPU settings vacjax applies by default: ``--xla_cpu_use_fusion_emitters=false`` and
+``--xla_cpu_experimental_ynn_fusion_type=`` (no YNNPACK library fusions).
 
-Why: with the emitters on (jaxlib 0.10's default) XLA:CPU compiles some long elementwise fusions
-of MJX's general kinematics into kernels that run thousands of times slower than the classic
-elemental emitter (docs/xla_cpu_fusion_emitters.md has the measurements and a reproducer). The
-setting only exists as a flag, and XLA reads ``XLA_FLAGS`` once, when the process's first
-backend starts, so :func:`apply` must run before that; ``import vacjax`` calls it.
+Why the first: with the emitters on (jaxlib 0.10's default) XLA:CPU compiles some long
+elementwise fusions of MJX's general kinematics into kernels that run thousands of times slower
+than the classic elemental emitter (docs/xla_cpu_fusion_emitters.md has the measurements and a
+reproducer). Why the second: jaxlib 0.10 hands reductions such as a force profile's sum over its
+knots (a (batch, 15, 3) → (batch, 3) reduce) to YNNPACK, whose kernel takes an eighth of the
+planar step on the CPU; XLA's own loop emitter does the same reduce in a quarter of the time
+(``gen3_planar3``'s closed loop runs ~1.3× faster without the library fusions; the 7-DoF arm's is
+unchanged). Both settings exist only as flags, and XLA reads ``XLA_FLAGS`` once, when the
+process's first backend starts, so :func:`apply` must run before that; ``import vacjax`` calls
+it.
 
-Safety rules:
+Safety rules, for each setting on its own:
 
-* XLA aborts the process on a flag it does not know, so the flag is added only where every
+* XLA aborts the process on a flag it does not know, so a flag is added only where every
   installed XLA library that parses ``XLA_FLAGS`` (jaxlib's, and those of installed PJRT plugins
   such as ``jax_plugins/xla_cuda12``) registers it — checked by looking for the flag's name, as
   the NUL-terminated string the flag table holds, in their shared objects. A jaxlib that drops
-  the flag is left untouched (nothing is added and nothing aborts).
-* A setting of the user's own (``=true``, ``=false`` or a bare ``--xla_cpu_use_fusion_emitters``)
-  is never touched, and other flags are kept: the flag is appended.
-* If a backend already started before :func:`apply` ran, the flag cannot take effect in this
-  process; :func:`apply` says so once with a :class:`RuntimeWarning` (and does not change
+  a flag is left untouched (nothing is added and nothing aborts).
+* A setting of the user's own (any value, or a bare ``--flag``) is never touched, and other
+  flags are kept: the settings are appended.
+* If a backend already started before :func:`apply` ran, the settings cannot take effect in
+  this process; :func:`apply` says so once with a :class:`RuntimeWarning` (and does not change
   ``XLA_FLAGS``, which would then describe a setting that is not in effect).
 
-The flag belongs to XLA's CPU compiler only: GPU and TPU compilations ignore it.
+Both flags belong to XLA's CPU compiler only: GPU and TPU compilations ignore them. They change
+the CPU programs' fusion and so their float32 rounding: a result written under other settings
+(a sweep store's fingerprint records ``XLA_FLAGS``) is not resumed under these.
 """
 
 from __future__ import annotations
@@ -34,11 +42,20 @@ import sys
 import warnings
 
 FLAG = "xla_cpu_use_fusion_emitters"
+YNN_FLAG = "xla_cpu_experimental_ynn_fusion_type"
+# (flag, value) in the order they are appended; an empty value clears a list-valued flag
+DEFAULTS = ((FLAG, "false"), (YNN_FLAG, ""))
 SETTING = f"--{FLAG}=false"
-_USER_SET = re.compile(rf"(^|\s)--{FLAG}(=|\s|$)")
 
-# What :func:`apply` found, for provenance: 'applied', 'user' (the user's XLA_FLAGS sets it),
-# 'unsupported' (an installed XLA does not know the flag), 'too-late' (a backend had started).
+
+def _user_sets(flag: str, flags: str) -> bool:
+    return re.search(rf"(^|\s)--{flag}(=|\s|$)", flags) is not None
+
+
+# What :func:`apply` found for each flag of :data:`DEFAULTS`, for provenance: 'applied', 'user'
+# (the user's XLA_FLAGS sets it), 'unsupported' (an installed XLA does not know the flag),
+# 'too-late' (a backend had started). ``status`` is the fusion emitters' entry.
+statuses: dict[str, str] = {}
 status: str | None = None
 _warned = False
 
@@ -64,10 +81,10 @@ def _contains(path: pathlib.Path, needle: bytes) -> bool:
 
 
 @functools.lru_cache(maxsize=None)
-def flag_known() -> bool:
+def flag_known(flag: str = FLAG) -> bool:
     """True where jaxlib and every installed ``jax_plugins`` plugin that ships XLA register
-    ``--xla_cpu_use_fusion_emitters`` (a plugin without shared objects is not checked)."""
-    needle = FLAG.encode() + b"\0"
+    ``--flag`` (a plugin without shared objects is not checked)."""
+    needle = flag.encode() + b"\0"
     groups = _shared_objects("jaxlib")
     try:
         groups += [g for g in _shared_objects("jax_plugins") if g]
@@ -84,29 +101,37 @@ def backend_started() -> bool:
     return bool(getattr(xb, "_backends", None))
 
 
-def apply() -> str:
-    """Append ``--xla_cpu_use_fusion_emitters=false`` to ``XLA_FLAGS`` where it is safe and the
-    user did not choose; returns (and stores in :data:`status`) what happened."""
+def apply() -> dict[str, str]:
+    """Append each setting of :data:`DEFAULTS` to ``XLA_FLAGS`` where it is safe and the user
+    did not choose; returns (and stores in :data:`statuses`) what happened, flag by flag."""
     global status, _warned
     flags = os.environ.get("XLA_FLAGS", "")
-    if _USER_SET.search(flags):
-        status = "user"
-    elif not flag_known():
-        status = "unsupported"
-    elif backend_started():
-        status = "too-late"
-        if not _warned:
-            _warned = True
-            warnings.warn(
-                "vacjax: a JAX backend started before `import vacjax`, so "
-                f"{SETTING} (XLA:CPU's fast path for vacjax's programs) cannot take effect in "
-                "this process; import vacjax first or set it in XLA_FLAGS yourself",
-                RuntimeWarning, stacklevel=3,
-            )
-    else:
-        os.environ["XLA_FLAGS"] = f"{flags} {SETTING}".strip()
-        status = "applied"
-    return status
+    found, add = {}, []
+    for flag, value in DEFAULTS:
+        if _user_sets(flag, flags):
+            found[flag] = "user"
+        elif not flag_known(flag):
+            found[flag] = "unsupported"
+        elif backend_started():
+            found[flag] = "too-late"
+        else:
+            found[flag] = "applied"
+            add.append(f"--{flag}={value}")
+    late = [f"--{f}={v}" for f, v in DEFAULTS if found[f] == "too-late"]
+    if late and not _warned:
+        _warned = True
+        warnings.warn(
+            "vacjax: a JAX backend started before `import vacjax`, so "
+            f"{' '.join(late)} (XLA:CPU's fast path for vacjax's programs) cannot take effect in "
+            "this process; import vacjax first or set it in XLA_FLAGS yourself",
+            RuntimeWarning, stacklevel=3,
+        )
+    if add:
+        os.environ["XLA_FLAGS"] = " ".join([flags] + add).strip()
+    statuses.clear()
+    statuses.update(found)
+    status = found[FLAG]
+    return dict(found)
 
 
 # --------------------------------------------------------------------------------------------
