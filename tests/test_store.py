@@ -123,10 +123,12 @@ def test_renamed_spec_file_resumes(small_spec, small_store, tmp_path):
     assert sweep.run_sweep(spec, store, progress=False)["chunks_written"] == 0
 
 
-@pytest.mark.parametrize("key, value", [("jax", "0.0.1"), ("cpu", "x86_64 Other CPU (features 0)")])
+@pytest.mark.parametrize("key, value", [("jax", "0.0.1"), ("cpu", "x86_64 Other CPU (features 0)"),
+                                        ("devices", 2)])
 def test_resume_under_another_fingerprint_is_refused(small_spec, small_store, tmp_path, key,
                                                       value):
-    """Another JAX, or another processor (XLA:CPU compiles for the host's instruction set)."""
+    """Another JAX, another processor (XLA:CPU compiles for the host's instruction set), or
+    another device count (``JAX_NUM_CPU_DEVICES`` sets it outside ``XLA_FLAGS``)."""
     store = tmp_path / "s.zarr"
     shutil.copytree(small_store, store)
     attrs = json.loads((store / ".zattrs").read_text())
@@ -135,7 +137,7 @@ def test_resume_under_another_fingerprint_is_refused(small_spec, small_store, tm
     fp[key] = value
     attrs["fingerprint"] = json.dumps(fp)
     (store / ".zattrs").write_text(json.dumps(attrs))
-    with pytest.raises(sweep.SweepError, match=rf"another setup \({key} '{re.escape(value)}'"):
+    with pytest.raises(sweep.SweepError, match=rf"another setup \({key} {re.escape(repr(value))}"):
         sweep.run_sweep(small_spec, store, progress=False)
     assert sweep.run_sweep(small_spec, store, progress=False, force_resume=True)["chunks_written"] == 0
 

@@ -1,6 +1,6 @@
 """The fingerprint of a store: what determines its bits besides the spec (resolved configs,
 sources, versions, device — on a CPU its processor too —, dynamics path, chunk and program
-sizes, XLA flags)."""
+sizes, XLA flags, device count)."""
 
 from __future__ import annotations
 
@@ -16,14 +16,14 @@ from .plan import Plan
 # mix differently computed chunks. The rest of the fingerprint is recorded for provenance.
 FINGERPRINT_KEYS = ("spec", "config", "vacjax_source", "jax", "jaxlib", "mujoco",
                     "mujoco-mjx", "device", "cpu", "x64", "dynamics", "chunk", "width", "lanes",
-                    "xla_flags")
+                    "xla_flags", "devices")
 
 
 def fingerprint(plan: Plan) -> dict:
     """What determines the bits of a store besides the spec: the resolved config of every cell
     (so a changed default shows), the package sources, the JAX / MuJoCo versions, the device
     kind (and on a CPU the processor), float width, the dynamics path of each model, the chunk
-    and program sizes and the XLA flags."""
+    and program sizes, the XLA flags and how many devices share each call."""
     import jax
 
     from vacjax import provenance
@@ -52,6 +52,9 @@ def fingerprint(plan: Plan) -> dict:
         "lanes": plan.lanes,
         "call_batch": plan.call_batch,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        # how many devices share each call: a 7-DoF chattering cell's last bit follows it, and
+        # JAX_NUM_CPU_DEVICES sets it without showing in XLA_FLAGS
+        "devices": plan.n_devices,
     }
 
 
