@@ -20,6 +20,7 @@ from typing import Any, Callable, Iterable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 TRACED = "traced"
 
@@ -40,8 +41,9 @@ CONFIG_KEYS = {"mode": "sim.mode", "surface": "controller.surface", "gain": "con
 EXACT_STATIC = ("afc", "filter")
 
 
-def codes(values: dict[str, str], dtype=jnp.float32) -> jax.Array:
-    """(len(NAMES),) codes of the options ``values`` names, in :data:`NAMES` order."""
+def codes(values: dict[str, str], dtype=np.float32) -> np.ndarray:
+    """(len(NAMES),) codes of the options ``values`` names, in :data:`NAMES` order (a host
+    array: Params are assembled on the host)."""
     out = []
     for name in NAMES:
         value = values[name]
@@ -50,7 +52,7 @@ def codes(values: dict[str, str], dtype=jnp.float32) -> jax.Array:
             raise ValueError(f"{CONFIG_KEYS[name]} = {value!r}: expected "
                              f"{'|'.join(map(str, CHOICES[name]))}")
         out.append(CHOICES[name].index(value))
-    return jnp.asarray(out, dtype)
+    return np.asarray(out, dtype)
 
 
 def choose(setup, params, names: str | tuple[str, ...], branch: Callable[..., Any]) -> Any:

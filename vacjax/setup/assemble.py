@@ -1,6 +1,10 @@
 """Config → (Setup, Params, Instance): the one place host-side values become arrays.
 
 Everything here runs before tracing, on validated :class:`vacjax.setup.config.Config` values.
+Params and Instances are built in NumPy, in the dtypes a program takes, and moved to the device
+in one transfer; with ``host=True`` they stay NumPy for a batch assembled on the host. A study
+assembles thousands of them, and one eager ``jnp.asarray`` per leaf (a device operation of
+~0.1 ms) made assembling the paper's instances take seconds.
 """
 
 from __future__ import annotations
@@ -41,7 +45,16 @@ def seed_key(seed: int) -> jax.Array:
 
 
 def _dtype():
-    return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    return np.float64 if jax.config.jax_enable_x64 else np.float32
+
+
+def _host(value, dtype) -> np.ndarray:
+    """``value`` as a host array of ``dtype`` (rounded as ``jnp.asarray`` rounds it); a value
+    computed under a trace (a config assembled inside ``jax.eval_shape`` or a caller's ``jit``)
+    stays traced."""
+    if isinstance(value, jax.core.Tracer):
+        return jnp.asarray(value, dtype)
+    return np.asarray(value, dtype=dtype)
 
 
 def setup_from_config(cfg: Config, *, record_every: int | None = None) -> Setup:
@@ -125,25 +138,27 @@ def fidelity_draw_from_config(cfg: Config) -> FidelityDraw:
     nv = len(cfg["sim.q0"] or cfg.spec.q0)
     rate = cfg["sensor.ft_rate_hz"]
     period = int(round(1.0 / (rate * dt))) if rate > 0 else 1
-    i32 = lambda v: jnp.asarray(v, jnp.int32)
-    per_joint = lambda key: jnp.asarray(cfg[key] or (0.0,) * nv, dtype)
+    i32 = lambda v: _host(v, np.int32)
+    per_joint = lambda key: _host(cfg[key] or (0.0,) * nv, dtype)
     return FidelityDraw(
         accel_delay=i32(cfg["sensor.accel_delay"]),
-        accel_bandwidth=jnp.asarray(cfg["sensor.accel_bandwidth_hz"], dtype),
+        accel_bandwidth=_host(cfg["sensor.accel_bandwidth_hz"], dtype),
         ft_period=i32(period),
         ft_delay=i32(whole_steps("sensor.ft_delay", cfg["sensor.ft_delay"], dt)),
         actuator_delay=i32(whole_steps("actuator.delay", cfg["actuator.delay"], dt)),
-        actuator_bandwidth=jnp.asarray(cfg["actuator.bandwidth_hz"], dtype),
+        actuator_bandwidth=_host(cfg["actuator.bandwidth_hz"], dtype),
         friction_viscous=per_joint("plant.friction_viscous"),
         friction_coulomb=per_joint("plant.friction_coulomb"),
-        friction_velocity=jnp.asarray(cfg["plant.friction_velocity"], dtype),
+        friction_velocity=_host(cfg["plant.friction_velocity"], dtype),
     )
 
 
-def params_from_config(cfg: Config) -> Params:
-    f = lambda key: jnp.asarray(cfg[key], _dtype())
+def params_from_config(cfg: Config, *, host: bool = False) -> Params:
+    """The law's numbers of a config: device arrays, or with ``host`` NumPy arrays (the same
+    values) for a batch assembled on the host."""
+    f = lambda key: _host(cfg[key], _dtype())
     limits = np.array(facts(cfg).torque_limits) * cfg["plant.torque_limit_scale"]
-    return Params(
+    params = Params(
         M=f("admittance.M"),
         f_n=f("admittance.f_n"),
         xdot_max=f("admittance.xdot_max"),
@@ -170,7 +185,7 @@ def params_from_config(cfg: Config) -> Params:
         posture_kd=f("controller.posture_kd"),
         dls_threshold=f("plant.dls_threshold"),
         dls_damping=f("plant.dls_damping"),
-        torque_limit=jnp.asarray(limits, _dtype()),
+        torque_limit=_host(limits, _dtype()),
         kv=f("controller.kv"),
         kp=f("controller.kp"),
         D_fixed=f("admittance.D_fixed"),
@@ -182,6 +197,7 @@ def params_from_config(cfg: Config) -> Params:
         delta_H_rows=_delta_H_rows(cfg),
         law_options=options.codes({n: cfg[k] for n, k in options.CONFIG_KEYS.items()}, _dtype()),
     )
+    return params if host else jax.device_put(params)
 
 
 def facts(cfg: Config) -> models.ModelFacts:
@@ -196,7 +212,7 @@ def _delta_H_rows(cfg: Config):
     n = cfg.spec.n
     rows = cfg["controller.delta_H_rows"]
     m = np.reshape(rows, (n, n)) if rows else np.diag(cfg["controller.delta_H"])
-    return jnp.asarray(m, _dtype())
+    return _host(m, _dtype())
 
 
 def link_masses(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
@@ -228,37 +244,40 @@ def profile_from_config(cfg: Config, key: jax.Array | None = None) -> forces.For
     return forces.make_profile(name, n, axis=cfg["force.axis"], **cfg["force.params"])
 
 
-def instance_from_config(cfg: Config, key: jax.Array | None = None) -> Instance:
+def instance_from_config(cfg: Config, key: jax.Array | None = None, *,
+                         host: bool = False) -> Instance:
     """The nominal instance of a config (``key`` defaults to the seed's key,
-    :func:`seed_key`)."""
+    :func:`seed_key`): device arrays, or with ``host`` NumPy arrays (the same values) for a
+    batch assembled on the host."""
     dt = _dtype()
     spec = facts(cfg).spec
     nominal = np.array(facts(cfg).nominal_masses, dtype=float)
     true, believed = link_masses(cfg)
     key = seed_key(cfg.seed) if key is None else key
     q0 = cfg["sim.q0"] or spec.q0
-    return Instance(
-        true_scale=jnp.asarray(true / nominal, dt),
-        model_scale=jnp.asarray(believed / nominal, dt),
-        profile=jax.tree.map(lambda a: jnp.asarray(a, dt), profile_from_config(cfg, key)),
-        force_scale=jnp.asarray(cfg["force.scale"], dt),
-        ft_noise_std=jnp.asarray(cfg["plant.ft_noise_std"], dt),
-        ft_bias=jnp.asarray(cfg["plant.ft_bias"], dt),
-        acc_noise_std=jnp.asarray(cfg["plant.acc_noise_std"], dt),
-        q0=jnp.asarray(q0, dt),
-        ref_amplitude=jnp.asarray(cfg["reference.amplitude"], dt),
-        ref_freq=jnp.asarray(cfg["reference.freq"], dt),
-        ref_phase=jnp.asarray(cfg["reference.phase"], dt),
+    inst = Instance(
+        true_scale=_host(true / nominal, dt),
+        model_scale=_host(believed / nominal, dt),
+        profile=jax.tree.map(lambda a: _host(a, dt), profile_from_config(cfg, key)),
+        force_scale=_host(cfg["force.scale"], dt),
+        ft_noise_std=_host(cfg["plant.ft_noise_std"], dt),
+        ft_bias=_host(cfg["plant.ft_bias"], dt),
+        acc_noise_std=_host(cfg["plant.acc_noise_std"], dt),
+        q0=_host(q0, dt),
+        ref_amplitude=_host(cfg["reference.amplitude"], dt),
+        ref_freq=_host(cfg["reference.freq"], dt),
+        ref_phase=_host(cfg["reference.phase"], dt),
         key=jax.random.key_data(key),
         human=human_from_config(cfg),
         wall=wall_from_config(cfg),
         fidelity=fidelity_draw_from_config(cfg),
     )
+    return jax.tree.map(lambda a: _host(a, a.dtype), inst) if host else jax.device_put(inst)
 
 
 def human_from_config(cfg: Config) -> human.HumanArm:
     """The configured human (``[human]`` keys), per-axis entries (n,)."""
-    f = lambda key: jnp.asarray(cfg[key], _dtype())  # noqa: E731
+    f = lambda key: _host(cfg[key], _dtype())  # noqa: E731
     return human.HumanArm(
         target=f("human.target"), start=f("human.start"), duration=f("human.duration"),
         K=f("human.K"), K_final=f("human.K_final"), stiffen_start=f("human.stiffen_start"),
@@ -278,8 +297,8 @@ def wall_from_config(cfg: Config) -> environment.Wall:
     else:
         normal[rows[0]] = 1.0
     d = _dtype()
-    return environment.Wall(normal=jnp.asarray(normal, d), offset=jnp.asarray(cfg["env.offset"], d),
-                            K=jnp.asarray(cfg["env.K"], d), D=jnp.asarray(cfg["env.D"], d))
+    return environment.Wall(normal=_host(normal, d), offset=_host(cfg["env.offset"], d),
+                            K=_host(cfg["env.K"], d), D=_host(cfg["env.D"], d))
 
 
 def from_config(cfg: Config, *, record_every: int | None = None):

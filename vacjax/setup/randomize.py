@@ -227,7 +227,7 @@ def nominal(cfg: Config) -> Nominal:
     """The nominal that :func:`draw` perturbs (build it once per batch)."""
     true, believed = link_masses(cfg)
     return Nominal(
-        instance_from_config(cfg),
+        instance_from_config(cfg, host=True),
         np.array(facts(cfg).nominal_masses, dtype=float), true, believed,
     )
 

@@ -45,7 +45,7 @@ def draw_instances(cfg: config_lib.Config, n: int, seed: int) -> types.Instance:
     between scenarios are paired). The controller keeps the configured believed masses while the
     true masses are jittered: the model is fixed, the world varies."""
     inst = randomize.draw_batch(cfg, ps.distribution(cfg.scenario), _keys(n, seed))
-    nominal = assemble.instance_from_config(cfg)
+    nominal = assemble.instance_from_config(cfg, host=True)
     return inst.replace(model_scale=jnp.broadcast_to(nominal.model_scale, inst.model_scale.shape))
 
 
@@ -133,7 +133,7 @@ def _plan(cfgs, n: int, n_record: int, seed: int, quick: bool,
     randomize.prepare_draws([(cfg, ps.distribution(cfg.scenario)) for cfg in cfgs.values()],
                             _keys(n, seed))
     draws = {name: draw_instances(cfg, n, seed) for name, cfg in cfgs.items()}
-    params = {name: assemble.params_from_config(cfg) for name, cfg in cfgs.items()}
+    params = {name: assemble.params_from_config(cfg, host=True) for name, cfg in cfgs.items()}
     k = n if quick else n_record
     together = batch_recordings() if together is None else together
     recording, metrics = {}, {}
@@ -141,7 +141,8 @@ def _plan(cfgs, n: int, n_record: int, seed: int, quick: bool,
         rec_setup = dataclasses.replace(setup, record_every=1)
         blocks = {}
         for name in names:
-            nominal = assemble.repeat_rows(assemble.instance_from_config(cfgs[name]), 1)
+            nominal = assemble.repeat_rows(
+                assemble.instance_from_config(cfgs[name], host=True), 1)
             inst = assemble.concat_rows([nominal, jax.tree.map(lambda a: a[:k], draws[name])])
             blocks[name] = (assemble.repeat_rows(params[name], 1 + k), inst)
         for part in ([names] if together else [[name] for name in names]):

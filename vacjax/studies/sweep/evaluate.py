@@ -45,7 +45,7 @@ def _call_inputs(plan: Plan, units: Sequence[tuple[int, int]]):
     for cell, slots in by_cell.items():  # one compiled draw per cell of the call
         keys = randomize.cell_keys(spec.seed, cell, np.concatenate(slots))
         insts[cell] = jax.device_get(randomize.draw_batch(plan.configs[cell], spec.random, keys))
-        params[cell] = jax.device_get(assemble.params_from_config(plan.configs[cell]))
+        params[cell] = assemble.params_from_config(plan.configs[cell], host=True)
     inst = assemble.concat_rows([jax.tree.map(lambda a: a[k * per:(k + 1) * per], insts[c])
                                  for c, k in order])
     prm = assemble.concat_rows([assemble.repeat_rows(params[c], per) for c, _ in order])
