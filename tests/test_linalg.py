@@ -39,3 +39,44 @@ def test_spd_solve_inverse_det_and_matmul_match_numpy(n):
     np.testing.assert_allclose(AB, A @ B, rtol=TOL)
     np.testing.assert_allclose(Ab, (A @ b[..., None])[..., 0], rtol=TOL)
     np.testing.assert_allclose(CA, C @ A, rtol=TOL)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 6, 7])
+def test_general_solve_matches_numpy(n):
+    rng = np.random.default_rng(100 + n)
+    A = rng.normal(size=(64, n, n)) + 0.5 * np.eye(n)  # non-symmetric, mostly well conditioned
+    b = rng.normal(size=(64, n))
+    with jax.enable_x64(True):
+        x = np.asarray(linalg.solve(A, b))
+    ref = np.linalg.solve(A, b[..., None])[..., 0]
+    # backward-stable elimination: error ≲ cond(A) · ε, per system
+    cond = np.linalg.cond(A)[:, None]
+    bound = TOL * cond * np.abs(ref).max(-1, keepdims=True)
+    assert np.all(np.abs(x - ref) <= bound), np.max(np.abs(x - ref) / bound)
+
+
+def test_general_solve_pivots_past_a_zero_leading_entry():
+    # without a row exchange the first pivot is 0 (or tiny) and elimination fails or loses
+    # every digit; partial pivoting solves these exactly to rounding
+    P = np.array([[0.0, 2.0, 1.0], [1.0, 1.0, 0.0], [3.0, 0.0, 1.0]])
+    T = np.array([[1e-20, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    b = np.array([1.0, 2.0, 3.0])
+    with jax.enable_x64(True):
+        for A in (P, T):
+            np.testing.assert_allclose(np.asarray(linalg.solve(A, b)), np.linalg.solve(A, b),
+                                       rtol=TOL)
+
+
+def test_general_solve_float32_as_accurate_as_lapack():
+    # the AFC loop's system in float32: I + (small positive) Ĥ_w Q B, as jnp.linalg.solve gives it
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(7)
+    A = (np.eye(3) + 0.5 * rng.normal(size=(4096, 3, 3))).astype(np.float32)
+    b = rng.normal(size=(4096, 3)).astype(np.float32)
+    ref = np.linalg.solve(A.astype(np.float64), b.astype(np.float64)[..., None])[..., 0]
+    err = lambda x: np.abs(np.asarray(x, np.float64) - ref) / np.abs(ref).max(-1, keepdims=True)  # noqa: E731
+    ours = err(jax.jit(linalg.solve)(A, b))
+    lapack = err(jax.jit(jax.vmap(jnp.linalg.solve))(A, b))
+    assert np.quantile(ours, 0.99) <= 2.0 * np.quantile(lapack, 0.99) + 1e-7
+    assert ours.max() <= 2.0 * lapack.max() + 1e-7

@@ -49,7 +49,7 @@ def loop_correction(H_w_hat: jax.Array, Q: jax.Array, B: jax.Array, gain: jax.Ar
     HQ = H_w_hat * Q[None, :]
     n = B.shape[0]
     A = jnp.eye(n, dtype=B.dtype) + gain * mm(HQ, B)
-    return jnp.linalg.solve(A, -gain * mm(HQ, xdd_1))
+    return linalg.solve(A, -gain * mm(HQ, xdd_1))
 
 
 def spectral_radius(M: jax.Array, squarings: int = 10) -> jax.Array:

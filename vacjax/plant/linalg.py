@@ -1,4 +1,4 @@
-"""Unrolled linear algebra for the small (n ≤ 7) SPD systems of the control step.
+"""Unrolled linear algebra for the small (n ≤ 7) systems of the control step.
 
 Why: under ``vmap`` on XLA:CPU, ``jnp.linalg.solve``/``cho_factor``/``det``/``inv`` on a batch of
 3×3 or 7×7 matrices lower to one LAPACK call per matrix, ~0.5 µs each — more than the rest of
@@ -103,6 +103,33 @@ def spd_det(A: jax.Array) -> jax.Array:
     for i in range(1, A.shape[-1]):
         d = d * L[i][i] ** 2
     return d
+
+
+def solve(A: jax.Array, b: jax.Array) -> jax.Array:
+    """A⁻¹ b for a general (non-symmetric) square A (..., n, n) and b (..., n): Gaussian
+    elimination with partial pivoting (LAPACK's getrf/getrs algorithm), unrolled. The pivot
+    search is a chain of compare-and-swap selects, so a row exchange costs element-wise
+    operations, not a gather; the solution does not depend on the order of the other rows."""
+    n = A.shape[-1]
+    a = [[A[..., i, j] for j in range(n)] + [b[..., i]] for i in range(n)]
+    for k in range(n):
+        for i in range(k + 1, n):  # row k ends holding the largest |a_ik|, i ≥ k
+            swap = jnp.abs(a[i][k]) > jnp.abs(a[k][k])
+            for j in range(k, n + 1):
+                a[k][j], a[i][j] = (jnp.where(swap, a[i][j], a[k][j]),
+                                    jnp.where(swap, a[k][j], a[i][j]))
+        inv = 1.0 / a[k][k]
+        for i in range(k + 1, n):
+            l_ik = a[i][k] * inv
+            for j in range(k + 1, n + 1):
+                a[i][j] = a[i][j] - l_ik * a[k][j]
+    x: list[jax.Array | None] = [None] * n
+    for i in reversed(range(n)):
+        t = a[i][n]
+        for j in range(i + 1, n):
+            t = t - a[i][j] * x[j]
+        x[i] = t / a[i][i]
+    return jnp.stack(x, axis=-1)
 
 
 def matmul(A: jax.Array, B: jax.Array) -> jax.Array:
