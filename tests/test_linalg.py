@@ -80,3 +80,17 @@ def test_general_solve_float32_as_accurate_as_lapack():
     lapack = err(jax.jit(jax.vmap(jnp.linalg.solve))(A, b))
     assert np.quantile(ours, 0.99) <= 2.0 * np.quantile(lapack, 0.99) + 1e-7
     assert ours.max() <= 2.0 * lapack.max() + 1e-7
+
+
+def test_afc_loop_correction_compiles_to_no_library_call():
+    # a LAPACK call per matrix under vmap costs more than the rest of the step on the CPU
+    import jax.numpy as jnp
+
+    from vacjax.control import afc_loop
+
+    f = jax.vmap(afc_loop.loop_correction)
+    args = (jnp.ones((8, 3, 3)), jnp.ones((8, 3)), jnp.ones((8, 3, 3)), jnp.ones(8), jnp.ones((8, 3)))
+    text = jax.jit(f).lower(*args).compile().as_text()
+    assert "custom_call_target" not in text
+    assert "custom_call_target" in jax.jit(jax.vmap(jnp.linalg.solve)).lower(
+        args[0], args[1]).compile().as_text(), "the check sees a LAPACK call where there is one"
