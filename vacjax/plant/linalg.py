@@ -112,7 +112,7 @@ def solve(A: jax.Array, b: jax.Array) -> jax.Array:
     operations, not a gather; the solution does not depend on the order of the other rows."""
     n = A.shape[-1]
     a = [[A[..., i, j] for j in range(n)] + [b[..., i]] for i in range(n)]
-    for k in range(n):
+    for k in range(n - 1):  # the last row has nothing below it to eliminate
         for i in range(k + 1, n):  # row k ends holding the largest |a_ik|, i ≥ k
             swap = jnp.abs(a[i][k]) > jnp.abs(a[k][k])
             for j in range(k, n + 1):
