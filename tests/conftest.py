@@ -30,6 +30,35 @@ if os.environ.get("VACJAX_TEST_CACHE", "1") != "0":
 # instead of a change of the device count halfway through the session.
 jax.devices()
 
+# `pytest -n auto` (pytest-xdist, the README's test command): one worker per core, at most
+# WORKERS_MAX and one per WORKER_MEMORY of the host's memory. Each worker is a JAX process that
+# compiles and keeps its own programs (the persistent cache shares the compiles): the suite's
+# two workers peaked at 3.6 and 4.2 GB RSS on the 2-core CPU. On one core, or with memory for
+# only one, the tests run in this process.
+WORKERS_MAX = 4
+WORKER_MEMORY = 6 << 30  # bytes
+
+
+def auto_workers(cores: int, memory: int | None) -> int:
+    """Workers for ``-n auto`` on ``cores`` cores and ``memory`` bytes (None: unknown); 0 runs
+    the tests in the controlling process."""
+    n = min(cores, WORKERS_MAX)
+    if memory is not None:
+        n = min(n, memory // WORKER_MEMORY)
+    return n if n > 1 else 0
+
+
+def pytest_xdist_auto_num_workers(config):
+    if os.environ.get("PYTEST_XDIST_AUTO_NUM_WORKERS"):
+        return None  # the user's count: xdist reads it
+    from vacjax.xla_flags import host_cores
+
+    try:
+        memory = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, OSError, ValueError):
+        memory = None
+    return auto_workers(host_cores(), memory)
+
 
 def assert_close_to_rounding(a, b, name, *, rtol: float, atol_of_max: float) -> None:
     """``a`` equals ``b`` to float32 rounding carried through a closed loop: within ``rtol``
