@@ -5,6 +5,7 @@ the statistics can be checked against NumPy."""
 from __future__ import annotations
 
 import pathlib
+import warnings
 
 import numpy as np
 import pytest
@@ -114,7 +115,10 @@ def test_cell_statistics_match_numpy(store):
                                                 sel=["layer=phi=0.03"])
     assert chosen == {"layer": "phi=0.03"}
     z = hm.reduce_stat(values, done, "mean")
-    np.testing.assert_allclose(z, np.nanmean(vel[:, :, 0, :], axis=-1), rtol=1e-6)
+    with warnings.catch_warnings():  # the unfinished cell: NaN (NumPy warns of the empty mean)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        expected = np.nanmean(vel[:, :, 0, :], axis=-1)
+    np.testing.assert_allclose(z, expected, rtol=1e-6)
     p95 = hm.reduce_stat(values, done, "p95")
     np.testing.assert_allclose(p95[0, 0], np.percentile(vel[0, 0, 0], 95), rtol=1e-6)
     frac = hm.reduce_stat(values, done, "frac_gt:0.5")
