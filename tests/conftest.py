@@ -14,6 +14,7 @@ from vacjax import provenance
 from vacjax.setup import assemble
 from vacjax.setup import config
 from vacjax.sim import rollout
+from vacjax.xla_flags import host_cores
 
 # The tests use the context manager jax.enable_x64 (jax >= 0.8); jax 0.7, the declared floor,
 # has it as jax.experimental.enable_x64 (removed in 0.9).
@@ -33,8 +34,8 @@ jax.devices()
 # `pytest -n auto` (pytest-xdist, the README's test command): one worker per core, at most
 # WORKERS_MAX and one per WORKER_MEMORY of the host's memory. Each worker is a JAX process that
 # compiles and keeps its own programs (the persistent cache shares the compiles): the suite's
-# two workers peaked at 3.6 and 4.2 GB RSS on the 2-core CPU. On one core, or with memory for
-# only one, the tests run in this process.
+# two workers peaked at 3.6 and 4.2 GB RSS on the 2-core CPU. On one core, with memory for only
+# one, or where JAX's default backend is an accelerator, the tests run in this process.
 WORKERS_MAX = 4
 WORKER_MEMORY = 6 << 30  # bytes
 
@@ -51,8 +52,8 @@ def auto_workers(cores: int, memory: int | None) -> int:
 def pytest_xdist_auto_num_workers(config):
     if os.environ.get("PYTEST_XDIST_AUTO_NUM_WORKERS"):
         return None  # the user's count: xdist reads it
-    from vacjax.xla_flags import host_cores
-
+    if jax.default_backend() != "cpu":
+        return 0  # each worker would claim most of the accelerator's memory for itself
     try:
         memory = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (AttributeError, OSError, ValueError):

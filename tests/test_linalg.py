@@ -1,6 +1,7 @@
 """The unrolled small-matrix linear algebra (vacjax.plant.linalg) against NumPy in float64."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -69,8 +70,6 @@ def test_general_solve_pivots_past_a_zero_leading_entry():
 
 def test_general_solve_float32_as_accurate_as_lapack():
     # the AFC loop's system in float32: I + (small positive) Ĥ_w Q B, as jnp.linalg.solve gives it
-    import jax.numpy as jnp
-
     rng = np.random.default_rng(7)
     A = (np.eye(3) + 0.5 * rng.normal(size=(4096, 3, 3))).astype(np.float32)
     b = rng.normal(size=(4096, 3)).astype(np.float32)
@@ -84,8 +83,6 @@ def test_general_solve_float32_as_accurate_as_lapack():
 
 def test_afc_loop_correction_compiles_to_no_library_call():
     # a LAPACK call per matrix under vmap costs more than the rest of the step on the CPU
-    import jax.numpy as jnp
-
     from vacjax.control import afc_loop
 
     f = jax.vmap(afc_loop.loop_correction)
