@@ -57,9 +57,56 @@ def wrap(text: str, width_in: float, fontsize: float = 10.0) -> str:
     return "\n".join(textwrap.fill(line, chars) for line in text.split("\n"))
 
 
-def suptitle(fig, text: str, fontsize: float = 10.0) -> None:
-    """A figure title wrapped to the figure's width."""
-    fig.suptitle(wrap(text, fig.get_figwidth() * 0.95, fontsize), fontsize=fontsize)
+def suptitle(fig, text: str, fontsize: float = 10.0, top: float | None = None) -> int:
+    """A figure title wrapped to the figure's width (its top ``top`` inches below the
+    figure's, default Matplotlib's place); returns its number of lines."""
+    text = wrap(text, fig.get_figwidth() * 0.95, fontsize)
+    at = {} if top is None else {"y": 1 - top / fig.get_figheight()}
+    fig.suptitle(text, fontsize=fontsize, **at)
+    return text.count("\n") + 1
+
+
+# DejaVu Sans advance widths in em: digits and the minus sign, the decimal point, others
+_GLYPH_EM = {**dict.fromkeys("0123456789\u2212-+", 0.636), ".": 0.318, " ": 0.318}
+
+
+def label_room(axis) -> float:
+    """Inches from the axes' edge to the far side of ``axis``'s (a y axis) tick labels and
+    label, from the labels its locator and formatter give now: what a layout engine would
+    measure by drawing, estimated without a draw."""
+    import matplotlib as mpl
+
+    lo, hi = sorted(axis.get_view_interval())
+    locs = [v for v in axis.get_majorticklocs() if lo - 1e-9 * abs(hi - lo) <= v <= hi + 1e-9 * abs(hi - lo)]
+    texts = axis.get_major_formatter().format_ticks(locs) if locs else []
+    size = mpl.font_manager.FontProperties(size=mpl.rcParams["ytick.labelsize"]).get_size_in_points()
+    width = max((sum(_GLYPH_EM.get(ch, 0.7) for ch in t) for t in texts), default=0.0) * size
+    tick = mpl.rcParams["ytick.major.size"] + mpl.rcParams["ytick.major.pad"]
+    label = axis.label.get_fontsize() * 1.2 + axis.labelpad if axis.label.get_text() else 0.0
+    return (tick + width + label) / 72 + 0.06
+
+
+def place_grid(fig, axes, twins=(), *, bottom: float, top: float, hspace: float,
+               edge: float = 0.1) -> None:
+    """Lay out ``fig``'s grid of ``axes`` (rows × columns) with margins and gaps in inches:
+    ``bottom``, ``top`` and ``hspace`` given, the left margin and the gaps between columns
+    sized from each column's y tick labels and labels (:func:`label_room`, and its ``twins``'
+    on the right: (column, twin axes) pairs), ``edge`` inches to spare at the figure's sides.
+    A layout engine (constrained, tight) measures every text of the figure in an extra draw,
+    which doubles the time to draw a gallery of many panels."""
+    nrow, ncol = axes.shape
+    need_left = [max(label_room(axes[r, c].yaxis) for r in range(nrow)) for c in range(ncol)]
+    need_right = [0.0] * ncol
+    for c, twin in twins:
+        need_right[c] = max(need_right[c], label_room(twin.yaxis))
+    left = edge + need_left[0]
+    right = edge + need_right[-1]
+    wspace = max((need_right[c - 1] + need_left[c] + edge for c in range(1, ncol)), default=0.0)
+    w, h = fig.get_size_inches()
+    ax_w = (w - left - right - (ncol - 1) * wspace) / ncol
+    ax_h = (h - bottom - top - (nrow - 1) * hspace) / nrow
+    fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h,
+                        wspace=wspace / ax_w, hspace=hspace / ax_h)
 
 
 def output_path(path: str | pathlib.Path, fmt: str | None) -> pathlib.Path:

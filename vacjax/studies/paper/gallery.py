@@ -28,8 +28,9 @@ def _draw_columns(plt, figures, results, names, path, title, fmt, dpi):
     following = any(results[n].cfg["sim.mode"] == "following" for n in names)
     rows = ["force", "velocity"] + (["position"] if following else []) + ["sigma", "gain"]
     ncol = len(names)
+    twins = []  # (column, K_d axes) of the following columns' position rows
     fig, axes = plt.subplots(len(rows), ncol, figsize=(3.5 * ncol, 1.3 * len(rows) + 0.9),
-                             sharex="col", squeeze=False, constrained_layout=True)
+                             sharex="col", squeeze=False)
     for c, name in enumerate(names):
         res = results[name]
         cfg, tr = res.cfg, res.traj
@@ -69,6 +70,7 @@ def _draw_columns(plt, figures, results, names, path, title, fmt, dpi):
                     a2 = ax.twinx()
                     a2.plot(t[sl], tr["K_d"][0, sl, i], color="tab:orange", lw=0.8)
                     a2.set_ylabel("$K_d$ [N/m]", color="tab:orange")
+                    twins.append((c, a2))
             elif row == "sigma":
                 ax.plot(t[sl], 1e3 * tr["sigma"][0, sl, i], "b", lw=0.6, label=r"$\sigma$")
                 if cfg["controller.switching"] != "sign":
@@ -88,7 +90,10 @@ def _draw_columns(plt, figures, results, names, path, title, fmt, dpi):
             f"({PANEL_LETTERS[c + 1] if ncol > 1 else 'a'}) {name}\n"
             f"median vel_rmse {np.nanmedian(m['vel_rmse']) * 1e3:.2f} mm/s, "
             f"chatter_tv {np.nanmedian(m['chatter_tv']):.3g} N/s", fontsize=figures.MIN_FONT)
-    figures.suptitle(fig, title, fontsize=9)
+    lines = figures.suptitle(fig, title, fontsize=9, top=0.05)
+    # inches: the wrapped title, then the two-line column titles; tick labels and time label
+    figures.place_grid(fig, axes, twins, bottom=0.42, top=0.05 + 0.16 * lines + 0.42,
+                       hspace=0.14)
     return figures.save(fig, path, fmt, dpi or figures.DPI)
 
 
