@@ -77,9 +77,11 @@ def label_room(axis) -> float:
     import matplotlib as mpl
 
     lo, hi = sorted(axis.get_view_interval())
-    locs = [v for v in axis.get_majorticklocs() if lo - 1e-9 * abs(hi - lo) <= v <= hi + 1e-9 * abs(hi - lo)]
+    slack = 1e-9 * (hi - lo)  # the locator's ticks at the limits, to rounding
+    locs = [v for v in axis.get_majorticklocs() if lo - slack <= v <= hi + slack]
     texts = axis.get_major_formatter().format_ticks(locs) if locs else []
-    size = mpl.font_manager.FontProperties(size=mpl.rcParams["ytick.labelsize"]).get_size_in_points()
+    size = mpl.font_manager.FontProperties(
+        size=mpl.rcParams["ytick.labelsize"]).get_size_in_points()
     width = max((sum(_GLYPH_EM.get(ch, 0.7) for ch in t) for t in texts), default=0.0) * size
     tick = mpl.rcParams["ytick.major.size"] + mpl.rcParams["ytick.major.pad"]
     label = axis.label.get_fontsize() * 1.2 + axis.labelpad if axis.label.get_text() else 0.0
@@ -92,8 +94,8 @@ def place_grid(fig, axes, twins=(), *, bottom: float, top: float, hspace: float,
     ``bottom``, ``top`` and ``hspace`` given, the left margin and the gaps between columns
     sized from each column's y tick labels and labels (:func:`label_room`, and its ``twins``'
     on the right: (column, twin axes) pairs), ``edge`` inches to spare at the figure's sides.
-    A layout engine (constrained, tight) measures every text of the figure in an extra draw,
-    which doubles the time to draw a gallery of many panels."""
+    A layout engine (constrained, tight) measures every text of the figure in an extra draw:
+    half as much again as the time to draw a gallery of many panels."""
     nrow, ncol = axes.shape
     need_left = [max(label_room(axes[r, c].yaxis) for r in range(nrow)) for c in range(ncol)]
     need_right = [0.0] * ncol
