@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import vacjax  # noqa: F401  (quiet mjx import)
-from vacjax import provenance
+from vacjax import compile_progress, provenance
 from vacjax.setup import assemble
 from vacjax.setup import config
 from vacjax.sim import rollout
@@ -25,6 +25,7 @@ if not hasattr(jax, "enable_x64"):
 
 if os.environ.get("VACJAX_TEST_CACHE", "1") != "0":
     provenance.enable_compilation_cache()
+compile_progress.collect_less()  # the tests trace hundreds of programs, as the CLI does
 
 # The tests run on the devices JAX starts with; starting the backend here makes `vacjax
 # --cpu-devices` (vacjax.xla_flags.apply_cpu_devices) in an in-process CLI test a no-op

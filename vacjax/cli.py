@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     import vacjax  # noqa: F401  (its XLA flags, before any backend starts)
-    from vacjax import provenance, xla_flags
+    from vacjax import compile_progress, provenance, xla_flags
     from vacjax.setup.config import ConfigError
 
     parser = build_parser()
@@ -78,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         xla_flags.apply_cpu_devices(args.cpu_devices or None)
     if not args.no_cache:
         provenance.enable_compilation_cache(args.cache_dir)
+    compile_progress.collect_less()
     try:
         return int(args.func(args) or 0)
     except ConfigError as e:

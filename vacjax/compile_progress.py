@@ -11,6 +11,7 @@ served by the persistent cache shows up as a short time.
 from __future__ import annotations
 
 import contextlib
+import gc
 import sys
 import threading
 import time
@@ -22,6 +23,27 @@ def log(message: str) -> None:
 
     tqdm.write(message, file=sys.stderr)
     sys.stderr.flush()
+
+
+# Python's cyclic collector scans its youngest generation every 700 net allocations and the older
+# ones every 10 scans of the one below. Tracing a closed loop allocates millions of short-lived
+# objects (tracers, equations, avals) beside ~230 k long-lived ones, and drawing a figure
+# Matplotlib's artists. At the defaults the scans took 12.6 % of the CPU time of tracing and
+# lowering the paper's Figs. 9-18 program and 11.4 % of drawing the quick gallery; at these
+# thresholds 1.0 % and 2.8 % (gc.callbacks timing, the 2-core CPU).
+GC_THRESHOLD = (50_000, 20, 20)
+
+
+def collect_less() -> None:
+    """Raise the cyclic garbage collector's thresholds to :data:`GC_THRESHOLD` for this process
+    (the CLI's, the gallery's workers', the tests'). A threshold already higher stays, and a
+    collector switched off (``gc.disable()`` or a first threshold of 0) stays off. Reference
+    counting still frees every object that is not in a cycle at once; cycles wait a little
+    longer."""
+    now = gc.get_threshold()
+    if now[0] == 0:
+        return
+    gc.set_threshold(*(max(a, b) for a, b in zip(now, GC_THRESHOLD)))
 
 
 def signature(args) -> tuple:

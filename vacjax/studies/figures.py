@@ -181,9 +181,11 @@ class Drawing:
             import concurrent.futures
             import multiprocessing
 
+            from vacjax.compile_progress import collect_less
+
             try:
                 self._pool = concurrent.futures.ProcessPoolExecutor(
-                    n, mp_context=multiprocessing.get_context("spawn"))
+                    n, mp_context=multiprocessing.get_context("spawn"), initializer=collect_less)
                 self._futures = [self._pool.submit(fn, *args) for fn, args in self._jobs]
             except (OSError, RuntimeError, NotImplementedError):
                 self._pool, self._futures = None, None
