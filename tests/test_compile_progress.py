@@ -84,7 +84,7 @@ def test_collect_less_raises_only(gc_state):
     assert not gc.isenabled()
 
 
-def test_cli_and_gallery_workers_collect_less(gc_state, tmp_path):
+def test_cli_and_gallery_workers_collect_less(gc_state):
     """The CLI's process and the gallery's worker processes run at the raised thresholds."""
     from vacjax import cli
     from vacjax.studies import figures
