@@ -25,7 +25,7 @@ if not hasattr(jax, "enable_x64"):
 
 if os.environ.get("VACJAX_TEST_CACHE", "1") != "0":
     provenance.enable_compilation_cache()
-compile_progress.collect_less()  # as the CLI: the tests trace and draw hundreds of programs and figures
+compile_progress.collect_less()  # as the CLI does: the tests trace hundreds of programs
 
 # The tests run on the devices JAX starts with; starting the backend here makes `vacjax
 # --cpu-devices` (vacjax.xla_flags.apply_cpu_devices) in an in-process CLI test a no-op
