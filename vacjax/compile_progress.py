@@ -5,7 +5,8 @@ XLA compiles of the closed loop take seconds to minutes and, left silent, look l
 command compiles ahead of time through :func:`compile_program` (``jit(f).lower(*args).compile()``
 — the same program a first call would build, so the numbers are the same bits) and prints
 ``compiling closed loop for batch 4096 (…) …`` before and the seconds it took after; a compile
-served by the persistent cache shows up as a short time.
+served by the persistent cache shows up as a short time. :func:`collect_less` makes the waits
+shorter: the garbage collector's settings for the processes that trace programs and draw figures.
 """
 
 from __future__ import annotations

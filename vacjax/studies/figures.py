@@ -85,7 +85,7 @@ def label_room(axis) -> float:
     width = max((sum(_GLYPH_EM.get(ch, 0.7) for ch in t) for t in texts), default=0.0) * size
     tick = mpl.rcParams["ytick.major.size"] + mpl.rcParams["ytick.major.pad"]
     label = axis.label.get_fontsize() * 1.2 + axis.labelpad if axis.label.get_text() else 0.0
-    return (tick + width + label) / 72 + 0.06
+    return (tick + width + label) / 72 + 0.06  # slack for what the glyph-width estimate misses
 
 
 def place_grid(fig, axes, twins=(), *, bottom: float, top: float, hspace: float,

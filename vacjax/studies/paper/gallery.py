@@ -90,9 +90,10 @@ def _draw_columns(plt, figures, results, names, path, title, fmt, dpi):
             f"({PANEL_LETTERS[c + 1] if ncol > 1 else 'a'}) {name}\n"
             f"median vel_rmse {np.nanmedian(m['vel_rmse']) * 1e3:.2f} mm/s, "
             f"chatter_tv {np.nanmedian(m['chatter_tv']):.3g} N/s", fontsize=figures.MIN_FONT)
-    lines = figures.suptitle(fig, title, fontsize=9, top=0.05)
-    # inches: the wrapped title, then the two-line column titles; tick labels and time label
-    figures.place_grid(fig, axes, twins, bottom=0.42, top=0.05 + 0.16 * lines + 0.42,
+    title_top = 0.05  # inches: the wrapped title, then the two-line column titles
+    lines = figures.suptitle(fig, title, fontsize=9, top=title_top)
+    # below the panels: tick labels and the time label
+    figures.place_grid(fig, axes, twins, bottom=0.42, top=title_top + 0.16 * lines + 0.42,
                        hspace=0.14)
     return figures.save(fig, path, fmt, dpi or figures.DPI)
 
