@@ -51,8 +51,8 @@ def program_width(backend: str, joints: int, instances: int) -> int | None:
 
 
 # Instances per device and call when --batch is not given: on a CPU the cost per instance-step
-# stops falling at ~256 and is flat to 16 384 (README, CPU scale); a GPU is launch-bound below
-# ~16 384 and fills from 65 536 (README, H100 scale). The memory budget caps both.
+# stops falling at ~256 and is flat to 16 384; a GPU is launch-bound below ~16 384 and fills
+# from 65 536 (docs/performance.md, the two scale tables). The memory budget caps both.
 AUTO_BATCH = {"cpu": 1024, "gpu": 65536}
 
 
