@@ -247,3 +247,78 @@ def test_all_diverged_cell_is_drawn_worst_and_reported(failing, tmp_path, capsys
     rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("0 ")]
     row = next(r for r in rows if "paper" in r and "phi=0.03" in r)
     assert f"{spec.instances}/{spec.instances}" in row.split()[4] and "inf / inf" in row
+
+
+LONG_SPEC = """
+[sweep]
+scenario = "paper-fig7"
+instances = 8
+chunk = 8
+[config]
+sim.duration = 0.3
+metrics.transient = 0.1
+[axes]
+"plant.mass_error_scale" = [0.0, 1.0]
+layer = [
+  { label = "saturation phi=0.03", "controller.switching" = "saturation", "controller.phi" = 0.03 },
+  { label = "saturation phi=0.1", "controller.switching" = "saturation", "controller.phi" = 0.1 },
+  { label = "variable lam=100", "controller.switching" = "variable", "controller.lam" = 100.0 },
+  { label = "variable lam=250", "controller.switching" = "variable", "controller.lam" = 250.0 },
+]
+"""
+
+
+def test_annotations_fit_their_cells_and_labels_do_not_overlap(tmp_path, monkeypatch):
+    """Values printed as "2.68e-04" and column labels of 18 characters: every annotation lies
+    inside its own cell and no two x tick labels overlap, as drawn."""
+    from vacjax.studies import figures
+
+    (tmp_path / "spec.toml").write_text(LONG_SPEC)
+    spec = sweep.load_spec(tmp_path / "spec.toml")
+    plan = sweep.make_plan(spec)
+    path = tmp_path / "store.zarr"
+    sweep.create_store(path, plan)
+    g = zarr.open_group(str(path), mode="r+")
+    shape = spec.shape + (spec.instances,)
+    # vel_rmse reads in mm/s: 2.7e-7 m/s prints as a 8-character "2.68e-04"-like value
+    vel = np.random.default_rng(1).uniform(2e-7, 9e-7, shape).astype(np.float32)
+    for m in spec.metrics:
+        value = np.zeros(shape, np.float32) if m in sweep.FLAG_METRICS else vel
+        g[m][...] = np.broadcast_to(value.reshape(value.shape + (1,) * (g[m].ndim - value.ndim)),
+                                    g[m].shape).astype(g[m].dtype)
+    _mark_finished(path, plan, g)
+    drawn = {}
+    save = figures.save
+
+    def keep(fig, out, *args, **kw):
+        fig.canvas.draw()
+        r = fig.canvas.get_renderer()
+        ax = fig.axes[0]
+        cells = ax.transData
+        boxes = []
+        for t in ax.texts:
+            i, j = t.get_position()
+            (x0, y0), (x1, y1) = cells.transform([(i - 0.5, j - 0.5), (i + 0.5, j + 0.5)])
+            boxes.append((t.get_text(), t.get_window_extent(r), (x0, y0, x1, y1)))
+        drawn["cells"] = boxes
+        ticks = [t for t in ax.get_xticklabels() if t.get_text()]
+        drawn["ticks"] = [t.get_window_extent(r) for t in ticks]
+        drawn["rotation"] = ticks[0].get_rotation()
+        drawn["line_px"] = ticks[0].get_fontsize() * fig.dpi / 72
+        drawn["column_px"] = abs(cells.transform((1, 0))[0] - cells.transform((0, 0))[0])
+        return save(fig, out, *args, **kw)
+
+    monkeypatch.setattr(figures, "save", keep)
+    hm.heatmap(str(path), x="layer", y="plant.mass_error_scale", metric="vel_rmse",
+               out=str(tmp_path / "long.png"), annotate=True)
+    assert len(drawn["cells"]) == 8 and all("e-04" in txt for txt, _, _ in drawn["cells"])
+    for txt, box, (x0, y0, x1, y1) in drawn["cells"]:
+        assert x0 <= box.x0 and box.x1 <= x1 and y0 <= box.y0 and box.y1 <= y1, txt
+    ticks = drawn["ticks"]
+    assert len(ticks) == 4
+    if drawn["rotation"] == 0:
+        for a, b in zip(ticks, ticks[1:]):
+            assert not a.overlaps(b), (a, b)
+    else:  # parallel slanted lines: one column apart, their gap across the text is Δx·sin θ
+        gap = drawn["column_px"] * np.sin(np.radians(drawn["rotation"]))
+        assert gap >= drawn["line_px"], (gap, drawn["line_px"])

@@ -50,10 +50,18 @@ def style() -> Iterator[None]:
         yield
 
 
+GLYPH_EM = 0.55  # an average glyph's width in em, for sizing text before it is drawn
+
+
+def text_width(text: str, fontsize: float = 10.0) -> float:
+    """Estimated width in inches of ``text``'s longest line at ``fontsize`` points."""
+    return max((len(line) for line in text.split("\n")), default=0) * GLYPH_EM * fontsize / 72
+
+
 def wrap(text: str, width_in: float, fontsize: float = 10.0) -> str:
     """``text`` broken into lines that fit ``width_in`` inches at ``fontsize`` points (an
-    average glyph is ~0.55 em wide), keeping existing line breaks."""
-    chars = max(int(width_in * 72 / (0.55 * fontsize)), 20)
+    average glyph is :data:`GLYPH_EM` wide), keeping existing line breaks."""
+    chars = max(int(width_in * 72 / (GLYPH_EM * fontsize)), 20)
     return "\n".join(textwrap.fill(line, chars) for line in text.split("\n"))
 
 

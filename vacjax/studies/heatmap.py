@@ -313,6 +313,10 @@ def heatmap(store: str, x: str, y: str, metric: str, out: str, stat: str = "mean
     # facets wrap into rows so that every cell keeps room for its annotation at print size
     two_lines = annotate and np.any(n_div > 0)  # "value / k/n div" needs a wider cell
     cell_w = 0.75 if two_lines else 0.3  # in
+    if annotate:  # and wider still where a value's text is longer than that
+        widest = max(figures.text_width(_cell_text(z[idx], n_div[idx], n_done[idx]),
+                                        figures.MIN_FONT) for idx in np.ndindex(z.shape))
+        cell_w = max(cell_w, widest + CELL_PAD)
     w = 0.6 + cell_w * nx
     ncols = max(1, min(n_f, int((PAGE_WIDTH - 1.0) // w)))
     nrows = math.ceil(n_f / ncols)
@@ -325,11 +329,22 @@ def heatmap(store: str, x: str, y: str, metric: str, out: str, stat: str = "mean
             ax.set_visible(False)
         return _draw(plt, figures, fig, axes, ds, x, y, facet, z, n_div, n_done, norm, annotate,
                      zlab, chosen, pool, title, store, stat, metric, cmap, out_path,
-                     Patch, Rectangle)
+                     Patch, Rectangle, cell_w)
+
+
+CELL_PAD = 0.08  # in: white space between a cell's annotation and the next cell's
+
+
+def _cell_text(v: float, n_div: int, n_done: int) -> str:
+    """A cell's annotation: its value and, where instances diverged, how many of how many."""
+    txt = _fmt(v)
+    if n_div > 0:
+        txt += f"\n{n_div}/{n_done} div"
+    return txt
 
 
 def _draw(plt, figures, fig, axes, ds, x, y, facet, z, n_div, n_done, norm, annotate, zlab,
-          chosen, pool, title, store, stat, metric, cmap, out_path, Patch, Rectangle):
+          chosen, pool, title, store, stat, metric, cmap, out_path, Patch, Rectangle, cell_w):
     n_f, ny, nx = z.shape
     cm = plt.get_cmap(cmap).with_extremes(bad="0.85")
     im = None
@@ -339,7 +354,10 @@ def _draw(plt, figures, fig, axes, ds, x, y, facet, z, n_div, n_done, norm, anno
         data = np.ma.masked_invalid(drawn_values(z[f], norm.vmin, norm.vmax))
         im = ax.imshow(data, origin="lower", aspect="auto", cmap=cm, norm=norm,
                        interpolation="nearest")
-        ax.set_xticks(range(nx), _ticks(ds, x), rotation=30 if nx > 4 else 0)
+        xticks = _ticks(ds, x)
+        # slanted where there are many columns or a label is wider than its column
+        slant = nx > 4 or max(figures.text_width(str(t), figures.MIN_FONT) for t in xticks) > cell_w
+        ax.set_xticks(range(nx), xticks, rotation=30 if slant else 0)
         ax.set_yticks(range(ny), _ticks(ds, y))
         ax.set_xlabel(_label(ds, x))
         if f % ncols == 0:
@@ -356,9 +374,7 @@ def _draw(plt, figures, fig, axes, ds, x, y, facet, z, n_div, n_done, norm, anno
                     ax.add_patch(Rectangle((i - 0.5, j - 0.5), 1, 1, fill=False, hatch="////",
                                            edgecolor="red", lw=1.2))
                 if annotate:
-                    txt = _fmt(z[f, j, i])
-                    if n_div[f, j, i] > 0:
-                        txt += f"\n{n_div[f, j, i]}/{n_done[f, j, i]} div"
+                    txt = _cell_text(z[f, j, i], n_div[f, j, i], n_done[f, j, i])
                     val = z[f, j, i]
                     dark = np.isfinite(val) and norm(val) < 0.5
                     ax.text(i, j, txt, ha="center", va="center", fontsize=figures.MIN_FONT,
