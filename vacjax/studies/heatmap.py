@@ -332,7 +332,7 @@ def heatmap(store: str, x: str, y: str, metric: str, out: str, stat: str = "mean
                      Patch, Rectangle, cell_w)
 
 
-CELL_PAD = 0.08  # in: white space between a cell's annotation and the next cell's
+CELL_PAD = 0.12  # in: white space between a cell's annotation and the next cell's
 
 
 def _cell_text(v: float, n_div: int, n_done: int) -> str:
