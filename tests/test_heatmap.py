@@ -280,7 +280,7 @@ def test_annotations_fit_their_cells_and_labels_do_not_overlap(tmp_path, monkeyp
     sweep.create_store(path, plan)
     g = zarr.open_group(str(path), mode="r+")
     shape = spec.shape + (spec.instances,)
-    # vel_rmse reads in mm/s: 2.7e-7 m/s prints as a 8-character "2.68e-04"-like value
+    # vel_rmse reads in mm/s: 2.7e-7 m/s prints as an 8-character value such as "2.68e-04"
     vel = np.random.default_rng(1).uniform(2e-7, 9e-7, shape).astype(np.float32)
     for m in spec.metrics:
         value = np.zeros(shape, np.float32) if m in sweep.FLAG_METRICS else vel
