@@ -15,7 +15,7 @@ from vacjax.studies import heatmap as hm
 from vacjax.studies import labels
 from vacjax.studies import sweep
 
-SPEC = """
+HEAD = """
 [sweep]
 scenario = "paper-fig7"
 instances = 8
@@ -24,6 +24,8 @@ chunk = 8
 sim.duration = 0.3
 metrics.transient = 0.1
 [axes]
+"""
+SPEC = HEAD + """
 "plant.mass_error_scale" = [0.0, 0.5, 1.0]
 "controller.bound" = ["paper", "corrected"]
 layer = [
@@ -33,15 +35,19 @@ layer = [
 """
 
 
-@pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    d = tmp_path_factory.mktemp("hm")
-    (d / "spec.toml").write_text(SPEC)
+def _empty_store(d: pathlib.Path, text: str):
+    """An empty sweep store of the spec ``text`` in ``d``: (path, plan, spec, open group)."""
+    (d / "spec.toml").write_text(text)
     spec = sweep.load_spec(d / "spec.toml")
     plan = sweep.make_plan(spec)
     path = d / "store.zarr"
     sweep.create_store(path, plan)
-    g = zarr.open_group(str(path), mode="r+")
+    return path, plan, spec, zarr.open_group(str(path), mode="r+")
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    path, plan, spec, g = _empty_store(tmp_path_factory.mktemp("hm"), SPEC)
     rng = np.random.default_rng(0)
     shape = spec.shape + (spec.instances,)
     vel = rng.uniform(0.0, 1.0, shape).astype(np.float32)
@@ -180,13 +186,7 @@ MIXED_DIVERGED = (0, 3, 5)
 
 @pytest.fixture(scope="module")
 def failing(tmp_path_factory):
-    d = tmp_path_factory.mktemp("fail")
-    (d / "spec.toml").write_text(SPEC)
-    spec = sweep.load_spec(d / "spec.toml")
-    plan = sweep.make_plan(spec)
-    path = d / "store.zarr"
-    sweep.create_store(path, plan)
-    g = zarr.open_group(str(path), mode="r+")
+    path, plan, spec, g = _empty_store(tmp_path_factory.mktemp("fail"), SPEC)
     rng = np.random.default_rng(1)
     shape = spec.shape + (spec.instances,)
     for m in spec.metrics:
@@ -249,15 +249,7 @@ def test_all_diverged_cell_is_drawn_worst_and_reported(failing, tmp_path, capsys
     assert f"{spec.instances}/{spec.instances}" in row.split()[4] and "inf / inf" in row
 
 
-LONG_SPEC = """
-[sweep]
-scenario = "paper-fig7"
-instances = 8
-chunk = 8
-[config]
-sim.duration = 0.3
-metrics.transient = 0.1
-[axes]
+LONG_SPEC = HEAD + """
 "plant.mass_error_scale" = [0.0, 1.0]
 layer = [
   { label = "saturation phi=0.03", "controller.switching" = "saturation", "controller.phi" = 0.03 },
@@ -273,12 +265,7 @@ def test_annotations_fit_their_cells_and_labels_do_not_overlap(tmp_path, monkeyp
     inside its own cell and no two x tick labels overlap, as drawn."""
     from vacjax.studies import figures
 
-    (tmp_path / "spec.toml").write_text(LONG_SPEC)
-    spec = sweep.load_spec(tmp_path / "spec.toml")
-    plan = sweep.make_plan(spec)
-    path = tmp_path / "store.zarr"
-    sweep.create_store(path, plan)
-    g = zarr.open_group(str(path), mode="r+")
+    path, plan, spec, g = _empty_store(tmp_path, LONG_SPEC)
     shape = spec.shape + (spec.instances,)
     # vel_rmse reads in mm/s: 2.7e-7 m/s prints as an 8-character value such as "2.68e-04"
     vel = np.random.default_rng(1).uniform(2e-7, 9e-7, shape).astype(np.float32)
