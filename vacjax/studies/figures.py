@@ -50,18 +50,27 @@ def style() -> Iterator[None]:
         yield
 
 
-GLYPH_EM = 0.55  # an average glyph's width in em, for sizing text before it is drawn
+AVERAGE_GLYPH_EM = 0.55  # an average glyph's width in em, for sizing text before it is drawn
+# DejaVu Sans advance widths in em: digits and the minus sign, the decimal point, others
+_DEJAVU_EM = {**dict.fromkeys("0123456789\u2212-+", 0.636), ".": 0.318, " ": 0.318}
+
+
+def em_width(line: str, glyphs: dict[str, float] | None = None,
+             other: float = AVERAGE_GLYPH_EM) -> float:
+    """Estimated width of one line of text in em: each glyph's width from ``glyphs``, ``other``
+    for the rest (without ``glyphs``, every glyph is ``other`` wide)."""
+    return sum(glyphs.get(ch, other) for ch in line) if glyphs else len(line) * other
 
 
 def text_width(text: str, fontsize: float = 10.0) -> float:
     """Estimated width in inches of ``text``'s longest line at ``fontsize`` points."""
-    return max((len(line) for line in text.split("\n")), default=0) * GLYPH_EM * fontsize / 72
+    return max((em_width(line) for line in text.split("\n")), default=0) * fontsize / 72
 
 
 def wrap(text: str, width_in: float, fontsize: float = 10.0) -> str:
     """``text`` broken into lines that fit ``width_in`` inches at ``fontsize`` points (an
-    average glyph is :data:`GLYPH_EM` wide), keeping existing line breaks."""
-    chars = max(int(width_in * 72 / (GLYPH_EM * fontsize)), 20)
+    average glyph is :data:`AVERAGE_GLYPH_EM` wide), keeping existing line breaks."""
+    chars = max(int(width_in * 72 / (AVERAGE_GLYPH_EM * fontsize)), 20)
     return "\n".join(textwrap.fill(line, chars) for line in text.split("\n"))
 
 
@@ -72,10 +81,6 @@ def suptitle(fig, text: str, fontsize: float = 10.0, top: float | None = None) -
     at = {} if top is None else {"y": 1 - top / fig.get_figheight()}
     fig.suptitle(text, fontsize=fontsize, **at)
     return text.count("\n") + 1
-
-
-# DejaVu Sans advance widths in em: digits and the minus sign, the decimal point, others
-_GLYPH_EM = {**dict.fromkeys("0123456789\u2212-+", 0.636), ".": 0.318, " ": 0.318}
 
 
 def label_room(axis) -> float:
@@ -90,7 +95,7 @@ def label_room(axis) -> float:
     texts = axis.get_major_formatter().format_ticks(locs) if locs else []
     size = mpl.font_manager.FontProperties(
         size=mpl.rcParams["ytick.labelsize"]).get_size_in_points()
-    width = max((sum(_GLYPH_EM.get(ch, 0.7) for ch in t) for t in texts), default=0.0) * size
+    width = max((em_width(t, _DEJAVU_EM, 0.7) for t in texts), default=0.0) * size
     tick = mpl.rcParams["ytick.major.size"] + mpl.rcParams["ytick.major.pad"]
     label = axis.label.get_fontsize() * 1.2 + axis.labelpad if axis.label.get_text() else 0.0
     return (tick + width + label) / 72 + 0.06  # slack for what the glyph-width estimate misses

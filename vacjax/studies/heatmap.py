@@ -349,14 +349,14 @@ def _draw(plt, figures, fig, axes, ds, x, y, facet, z, n_div, n_done, norm, anno
     cm = plt.get_cmap(cmap).with_extremes(bad="0.85")
     im = None
     ncols = axes.shape[1]
+    xticks = _ticks(ds, x)
+    # slanted where there are many columns or a label is wider than its column
+    slant = nx > 4 or max(figures.text_width(str(t), figures.MIN_FONT) for t in xticks) > cell_w
     for f in range(n_f):
         ax = axes.flat[f]
         data = np.ma.masked_invalid(drawn_values(z[f], norm.vmin, norm.vmax))
         im = ax.imshow(data, origin="lower", aspect="auto", cmap=cm, norm=norm,
                        interpolation="nearest")
-        xticks = _ticks(ds, x)
-        # slanted where there are many columns or a label is wider than its column
-        slant = nx > 4 or max(figures.text_width(str(t), figures.MIN_FONT) for t in xticks) > cell_w
         ax.set_xticks(range(nx), xticks, rotation=30 if slant else 0)
         ax.set_yticks(range(ny), _ticks(ds, y))
         ax.set_xlabel(_label(ds, x))
