@@ -60,6 +60,21 @@ def test_every_implementation_measured_and_ratios_consistent(small_run):
     assert row["compile_s"] >= 0 and row["peak_rss_mb"] > 0
 
 
+def test_the_closed_loop_runs_a_sweeps_program(small_run, monkeypatch):
+    """(b) runs what a sweep of cells of that many instances runs: on the CPU, sub-batches of
+    the arm's fixed width (the 7-DoF arm's 256 lanes at 1024 rows, the planar arm's 1024 at
+    4096), one vmap where the rows are that width or not a multiple of it."""
+    from vacjax.studies import sweep
+
+    (row,) = small_run[1]["results"]
+    assert row["closed_loop_lanes"] is None  # 2 rows: one vmap
+    lanes = lambda model, batch: bench.closed_loop_lanes(*bench.build(model, batch, 8)[1::2])  # noqa: E731
+    assert lanes("gen3", 1024) == 256 and lanes("gen3_planar3", 4096) == 1024
+    assert lanes("gen3_planar3", 256) == 0
+    monkeypatch.setitem(sweep.PROGRAM_WIDTH, "cpu", ((None, 4),))
+    assert [lanes("gen3_planar3", b) for b in (8, 4, 6)] == [4, 0, 0]
+
+
 def test_table_shows_missing_values_as_dashes():
     row = {"batch": 4, "closed_loop_steps_per_s": 2.5e6, "physics_steps_per_s": None}
     text = bench.format_table([row])

@@ -55,3 +55,22 @@ def test_with_instance_axis_keeps_values_and_batches_all_but_the_step_counter():
     assert all(others)
     # without the hint some of the initial carry is the same for every instance
     assert not all(jax.tree.leaves(plain_b[1]))
+
+
+def test_sub_batches_share_the_unbatched_fields_and_keep_each_lanes_bits():
+    """``lanes`` splits only the batched fields: 8 instances on 4 lanes, with one Params shared
+    by all, equal the plain 4-instance program on each half bit for bit (the bench's closed loop
+    and a sweep's fixed-width program run this way)."""
+    from vacjax.studies import bench
+
+    _, setup, params, inst = bench.build("gen3_planar3", 8, 20)
+    axes = rollout.all_batched(inst)
+    on_lanes = rollout.batched_run(setup, None, axes, lanes=4, metrics_only=True)(params, inst)
+    plain = rollout.batched_run(setup, None, axes, metrics_only=True)
+    halves = [plain(params, jax.tree.map(lambda x, s=s: x[s], inst))
+              for s in (slice(0, 4), slice(4, 8))]
+    assert set(on_lanes) == set(halves[0])
+    for k, v in on_lanes.items():
+        want = np.concatenate([np.asarray(h[k]) for h in halves])
+        assert np.asarray(v).shape == want.shape and np.asarray(v).tobytes() == want.tobytes(), k
+    assert np.isfinite(np.asarray(on_lanes["vel_rmse"])).all()

@@ -159,7 +159,9 @@ def test_program_width_by_backend_arm_and_instances():
     """The CPU's fixed width follows the arm (where each one's cost per instance-step stops
     falling), at most the largest power of two within a cell's instances (no padded lanes); a
     GPU runs a chunk as one sub-batch."""
-    assert sweep.program_width("cpu", 2, 256) == sweep.program_width("cpu", 3, 1000) == 64
+    assert sweep.program_width("cpu", 2, 256) == sweep.program_width("cpu", 3, 256) == 256
+    assert sweep.program_width("cpu", 3, 1000) == 512
+    assert sweep.program_width("cpu", 3, 5000) == sweep.AUTO_BATCH["cpu"] == 1024
     assert sweep.program_width("cpu", 7, 256) == 256
     assert sweep.program_width("cpu", 7, 64) == sweep.program_width("cpu", 7, 100) == 64
     assert sweep.program_width("cpu", 3, 1) == sweep.MIN_PROGRAM_BATCH

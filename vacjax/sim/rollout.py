@@ -173,10 +173,12 @@ def batched_run(setup, params_axes: Any = None, inst_axes: Any = None, *, device
     both None runs one instance. ``devices`` > 0 splits the batch over that many local devices
     with ``shard_map``: each device runs the same vmapped program on its own slice, so an
     instance's bits do not depend on how many devices share the work (an SPMD-partitioned
-    ``jit`` would re-fuse the batch and change the float rounding). ``lanes`` > 0 (every field
-    batched) runs each device's rows as ``lax.map`` over sub-batches of that many lanes: on
-    XLA:CPU an instance's rounding depends on its lane and on the vmap's width, so a fixed
-    width makes its bits independent of how many rows a call holds. ``metric_names``: return
+    ``jit`` would re-fuse the batch and change the float rounding). ``lanes`` > 0 runs each
+    device's rows as ``lax.map`` over sub-batches of that many lanes (the unbatched fields
+    shared by all): on XLA:CPU an instance's rounding depends on its lane and on the vmap's
+    width, so a fixed width makes its bits independent of how many rows a call holds, and a
+    sub-batch whose intermediates stay in cache runs faster than one wide vmap (the 7-DoF arm
+    1.7× at 1024 rows on 256 lanes, docs/performance.md). ``metric_names``: return
     only these metrics; the accumulators nothing returned depends on are then dead code that
     XLA removes from the loop (a sweep of three metrics runs ~1.5× faster on the CPU); the kept
     metrics agree with the full program's to float32 rounding (the smaller loop fuses
@@ -195,13 +197,7 @@ def batched_run(setup, params_axes: Any = None, inst_axes: Any = None, *, device
             return jax.jit(one)
         batched = jax.vmap(one, in_axes=(params_axes, inst_axes))
         if lanes > 0:
-            vmapped = batched
-
-            def batched(params, inst):  # rows → (rows / lanes, lanes) sub-batches, in order
-                subs = jax.tree.map(lambda x: x.reshape((-1, lanes) + x.shape[1:]),
-                                    (params, inst))
-                out = jax.lax.map(lambda pi: vmapped(*pi), subs)
-                return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
+            batched = _in_sub_batches(batched, (params_axes, inst_axes), lanes)
         if devices <= 0:
             return jax.jit(batched)
         from jax.sharding import PartitionSpec as P
@@ -221,6 +217,30 @@ def batched_run(setup, params_axes: Any = None, inst_axes: Any = None, *, device
         return jax.jit(fn)
 
     return programs.cached(key, build)
+
+
+def _in_sub_batches(vmapped: Callable, axes: Any, lanes: int) -> Callable:
+    """``vmapped(*args)`` over rows → ``lax.map`` of it over (rows / lanes, lanes) sub-batches,
+    in order. ``axes``: the ``in_axes`` of ``args`` (0 or None per leaf, or None for a whole
+    subtree); the unbatched leaves are passed to every sub-batch as they are."""
+    mark = lambda a, x: jax.tree.map(lambda _: a is not None, x)  # noqa: E731
+
+    def fn(*args):
+        leaves, tree = jax.tree.flatten(args)
+        rows = jax.tree.leaves(jax.tree.map(mark, axes, args, is_leaf=lambda a: a is None))
+        rows_at = [i for i, r in enumerate(rows) if r]
+        subs = [leaves[i].reshape((-1, lanes) + leaves[i].shape[1:]) for i in rows_at]
+
+        def one(sub):
+            full = list(leaves)
+            for i, x in zip(rows_at, sub):
+                full[i] = x
+            return vmapped(*jax.tree.unflatten(tree, full))
+
+        out = jax.lax.map(one, subs)
+        return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), out)
+
+    return fn
 
 
 def rollout(

@@ -7,7 +7,9 @@ batch × steps / run time, measured after a warm-up call and ``block_until_ready
   per-instance true link masses (``mjx.Model`` fields ``body_mass``/``body_inertia`` batched);
 * (b) the full vacjax closed loop (:func:`vacjax.sim.rollout.rollout`, all-batched instances from
   :func:`vacjax.setup.randomize.draw_batch`): proposed surface, reachability gain, variable boundary
-  layer, AFC with the LPF2 → PSMF filter chain, SPEC §7 metrics accumulated online;
+  layer, AFC with the LPF2 → PSMF filter chain, SPEC §7 metrics accumulated online — as a
+  sweep runs it: on a CPU each device's rows in sub-batches of the sweep's fixed width
+  (:func:`closed_loop_lanes`), elsewhere one vmap;
 * (c) the same law in NumPy over MuJoCo C, one instance at a time, one process per core
   (:func:`vacjax.studies.reference.run_reference_parallel`); its rate does not depend on the batch, so it
   is measured on ``--ref-instances`` instances;
@@ -158,6 +160,20 @@ def closed_loop_devices(inst) -> int:
     return sharding.even_devices(jax.tree.leaves(inst)[0].shape[0])
 
 
+def closed_loop_lanes(setup, inst) -> int:
+    """Lanes of (b)'s sub-batches: the fixed width a sweep of cells of this many instances runs
+    on this backend (``sweep.plan.program_width``: on a CPU, a ``lax.map`` over sub-batches
+    that stay in cache), or 0 where it runs each device's rows as one vmap."""
+    import jax
+
+    from vacjax.sim import rollout
+    from vacjax.studies.sweep.plan import program_width
+
+    rows = jax.tree.leaves(inst)[0].shape[0] // max(closed_loop_devices(inst), 1)
+    width = program_width(jax.default_backend(), rollout.plant_for(setup).nv, rows)
+    return width if width and width < rows and rows % width == 0 else 0
+
+
 def prepare_closed_loop(setup, params, inst):
     """Compiled (b): ``(run, compile_s, metrics)``; the first call (compile + one run) is timed
     and the compile time is that minus one warm run."""
@@ -166,7 +182,8 @@ def prepare_closed_loop(setup, params, inst):
     from vacjax.sim import rollout
 
     axes = rollout.all_batched(inst)
-    fn = rollout.batched_run(setup, None, axes, devices=closed_loop_devices(inst))
+    fn = rollout.batched_run(setup, None, axes, devices=closed_loop_devices(inst),
+                             lanes=closed_loop_lanes(setup, inst))
     run = lambda: jax.block_until_ready(fn(params, inst))  # noqa: E731
     t0 = time.perf_counter()
     out = run()
@@ -225,7 +242,10 @@ def bench_one(model: str, batch: int, steps: int, skip: set[str], *, repeat: int
         compile_progress.log(f"compiled MJX physics for {what} in {row['physics_compile_s']:.1f} s")
     if "b" not in skip:
         row["closed_loop_devices"] = max(closed_loop_devices(inst), 1)
+        row["closed_loop_lanes"] = closed_loop_lanes(setup, inst) or None
         on = f" on {row['closed_loop_devices']} devices" if row["closed_loop_devices"] > 1 else ""
+        if row["closed_loop_lanes"]:
+            on += f" in sub-batches of {row['closed_loop_lanes']}"
         compile_progress.log(f"compiling (b) vacjax closed loop for {what}{on} …")
         runs["b"], row["compile_s"], metrics = prepare_closed_loop(setup, params, inst)
         compile_progress.log(f"compiled closed loop for {what} in {row['compile_s']:.1f} s")
@@ -321,6 +341,7 @@ TABLE_COLUMNS = (
     ("batch", "batch"),
     ("physics_steps_per_s", "(a) mjx phys"),
     ("closed_loop_steps_per_s", "(b) vacjax"),
+    ("closed_loop_lanes", "(b) lanes"),
     ("reference_steps_per_s", "(c) ref 1-by-1"),
     ("batch_peer_steps_per_s", "(d) batch+np"),
     ("batch_physics_steps_per_s", "(e) batch phys"),

@@ -16,10 +16,10 @@ from .store import _free_mb, store_bytes
 
 # Rough closed-loop throughput of a sweep (instance-steps per second, compile excluded) on the
 # 2-core CPU of the development machine with the fixed-width program (plan.program_width): the
-# shipped gen3_planar3 studies 0.9–1.3 M, the 7-DoF sweeps/gen3_spatial.toml 0.13 M (64 lanes;
-# 0.25 M on 256); planar2 taken as no slower than gen3_planar3. Used only for the --dry-run
-# time estimate.
-RATE_HINT = {"gen3_planar3": 9.0e5, "planar2": 9.0e5, "gen3": 1.3e5}
+# shipped gen3_planar3 studies 1.2–1.6 M on 256 lanes (0.7–1.0 M on 64), the 7-DoF
+# sweeps/gen3_spatial.toml 0.13 M (64 lanes; 0.25 M on 256); planar2 taken as no slower than
+# gen3_planar3. Used only for the --dry-run time estimate.
+RATE_HINT = {"gen3_planar3": 1.2e6, "planar2": 1.2e6, "gen3": 1.3e5}
 COMPILE_HINT_S = 25.0
 
 

@@ -26,15 +26,17 @@ MAX_AUTO_CHUNK = 2048
 # the plain width-W program on each, measured). Other backends run one sub-batch of the whole
 # chunk (lane = position in the chunk).
 # W is where the width-W program's cost per instance-step stops falling, by the most joints of
-# the sweep's arms. This project's 2-core x86-64 CPU, M instance-steps/s of a metrics-only call
-# (2026-12-17, widths in turn): gen3_planar3 (1024 rows, 1000 steps) 16 lanes 0.31–0.45, 32:
-# 0.54–0.72, 64: 0.80–1.06, 128: 0.86–1.03; the 7-DoF gen3 (256 rows, 200 steps) 16: 0.067,
-# 64: 0.14–0.15, 128: 0.19, 256: 0.25–0.26. A slot holds whole sub-batches, so a cell of fewer
-# instances than W would be padded: W is then the largest power of two within the spec's
-# instances (a 64-instance gen3 study runs at 0.14 M/s on 64 lanes, not at a quarter of 0.25 M
-# on 256).
+# the sweep's arms, and no wider than the CPU's default call (AUTO_BATCH), which an
+# auto-sized chunk (up to MAX_AUTO_CHUNK) fills without padding. This project's 2-core x86-64 CPU, M closed-loop steps/s of `vacjax bench`'s
+# law, the widths compiled in one process and timed in turn (best of 5; 2026-12-18):
+# gen3_planar3 (4096 rows, 1000 steps) 64 lanes 1.51, 256: 2.27, 1024: 2.28, one vmap of all
+# 4096 2.43 — below ~256 lanes the step's few hundred kernels cost more to launch than to run;
+# the 7-DoF gen3 (1024 rows, 200 steps) 128: 0.30, 256: 0.32, 512: 0.27, one vmap 0.19 — wider
+# sub-batches' intermediates leave the cache. A slot holds whole sub-batches, so a cell of
+# fewer instances than W would be padded: W is then the largest power of two within the
+# spec's instances (a 64-instance gen3 study runs on 64 lanes).
 PROGRAM_WIDTH: dict[str, tuple[tuple[int | None, int], ...]] = {
-    "cpu": ((3, 64), (None, 256)),  # (most joints, lanes), None: any number
+    "cpu": ((3, 1024), (None, 256)),  # (most joints, lanes), None: any number
 }
 MIN_PROGRAM_BATCH = 2
 
