@@ -186,3 +186,44 @@ def test_square_operational_form_equals_inverse_form():
         b = plant_lib.task_dynamics("operational", dyn, kin.J, kin.Jdot_qdot, 0.0)
         np.testing.assert_allclose(a.H_w, b.H_w, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(a.SG_w, b.SG_w, rtol=1e-9, atol=1e-10)
+
+
+def _dot_precisions(jaxpr, out):
+    """The ``precision`` of every ``dot_general`` in ``jaxpr`` and its sub-jaxprs (scan, cond,
+    while, pjit bodies)."""
+    from jax.extend import core
+
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            out.append(eqn.params.get("precision"))
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, (list, tuple)) else (value,):
+                if isinstance(sub, core.ClosedJaxpr):
+                    _dot_precisions(sub.jaxpr, out)
+                elif isinstance(sub, core.Jaxpr):
+                    _dot_precisions(sub, out)
+    return out
+
+
+def test_every_matrix_product_of_the_closed_loop_asks_for_full_float32():
+    """At XLA's default precision a GPU may run float32 dots in TF32 (10-bit mantissa); XLA:CPU
+    never does, so a CPU test cannot see the difference in the numbers. The traced closed loop
+    of every shipped scenario, and of the 7-DoF arm under each law, must therefore ask for
+    HIGHEST in every dot it has (the 7-DoF arm's orientation products are dots)."""
+    from vacjax.setup import assemble, config
+    from vacjax.setup.scenarios import list_scenarios
+    from vacjax.sim import rollout
+
+    runs = [(name, {}) for name, _ in list_scenarios()]
+    runs += [("gen3-spatial-leading", {"controller.law": law})
+             for law in ("admittance-ct", "super-twisting")]
+    seen = 0
+    for name, extra in runs:
+        cfg = config.load(name, overrides={"sim.duration": 0.01, **extra})
+        setup, params, inst = assemble.from_config(cfg)
+        jaxpr = jax.make_jaxpr(lambda p, i: rollout.run(setup, p, i)[:2])(params, inst)
+        for precision in _dot_precisions(jaxpr.jaxpr, []):
+            assert precision is not None and all(
+                p == jax.lax.Precision.HIGHEST for p in precision), (name, extra, precision)
+            seen += 1
+    assert seen >= 4  # the 7-DoF arm's two orientation products, in both gen3 scenarios

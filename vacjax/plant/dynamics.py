@@ -197,6 +197,12 @@ class JointDynamics(NamedTuple):
     bias: jax.Array
 
 
+# Matrix products written as dots ask for full float32: at XLA's default precision a GPU may
+# multiply float32 in TF32 (10-bit mantissa), which puts ~1e-3 relative noise into the
+# orientation error and its rate. XLA:CPU computes float32 dots in float32 either way.
+FULL = jax.lax.Precision.HIGHEST
+
+
 def _rotation_vector(R: jax.Array) -> jax.Array:
     """log map SO(3) → R³, where-safe at the identity and away from π."""
     cos = jnp.clip((jnp.trace(R) - 1.0) / 2.0, -1.0, 1.0)
@@ -219,7 +225,7 @@ def log_rate_matrix(e: jax.Array) -> jax.Array:
     ts = jnp.where(small, 1.0, theta)
     c = jnp.where(small, 1.0 / 12.0, 1.0 / ts**2 - (1.0 + jnp.cos(ts)) / (2.0 * ts * jnp.sin(ts)))
     E = jnp.array([[0.0, -e[2], e[1]], [e[2], 0.0, -e[0]], [-e[1], e[0], 0.0]], dtype=e.dtype)
-    return jnp.eye(3, dtype=e.dtype) - 0.5 * E + c * (E @ E)
+    return jnp.eye(3, dtype=e.dtype) - 0.5 * E + c * jnp.matmul(E, E, precision=FULL)
 
 
 def task_position(
@@ -235,7 +241,7 @@ def task_position(
     chart for the admittance's x − x_c while |e| stays small (≤ 0.1 rad → ≤ 5 %).
     """
     if R_ref is not None and spec.n >= 6:
-        R = R @ R_ref.T
+        R = jnp.matmul(R, R_ref.T, precision=FULL)
     rot = _rotation_vector(R)
     parts = []
     for a in spec.axes:
