@@ -209,7 +209,8 @@ def test_every_matrix_product_of_the_closed_loop_asks_for_full_float32():
     """At XLA's default precision a GPU may run float32 dots in TF32 (10-bit mantissa); XLA:CPU
     never does, so a CPU test cannot see the difference in the numbers. The traced closed loop
     of every shipped scenario, and of the 7-DoF arm under each law, must therefore ask for
-    HIGHEST in every dot it has (the 7-DoF arm's orientation products are dots)."""
+    HIGHEST in every dot it has (the 7-DoF arm's orientation products are dots, and MJX's
+    kinematics has many)."""
     from vacjax.setup import assemble, config
     from vacjax.setup.scenarios import list_scenarios
     from vacjax.sim import rollout
@@ -217,6 +218,8 @@ def test_every_matrix_product_of_the_closed_loop_asks_for_full_float32():
     runs = [(name, {}) for name, _ in list_scenarios()]
     runs += [("gen3-spatial-leading", {"controller.law": law})
              for law in ("admittance-ct", "super-twisting")]
+    runs += [(name, {"plant.kinematics": "mjx"})  # MJX's general pipeline (any tree of joints)
+             for name in ("paper-fig8-leading", "gen3-spatial-leading")]
     seen = 0
     for name, extra in runs:
         cfg = config.load(name, overrides={"sim.duration": 0.01, **extra})
@@ -226,4 +229,4 @@ def test_every_matrix_product_of_the_closed_loop_asks_for_full_float32():
             assert precision is not None and all(
                 p == jax.lax.Precision.HIGHEST for p in precision), (name, extra, precision)
             seen += 1
-    assert seen >= 4  # the 7-DoF arm's two orientation products, in both gen3 scenarios
+    assert seen > 8  # the 7-DoF arm's two orientation products per gen3 run, and MJX's

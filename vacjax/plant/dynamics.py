@@ -260,9 +260,10 @@ def mjx_frames(plant: Plant, qpos: jax.Array, qvel: jax.Array) -> chain_lib.Fram
     arm is a serial hinge chain (every shipped model); this path is its reference in the tests."""
     m = plant.mjx_model
     d = plant.data0.replace(qpos=qpos, qvel=qvel)
-    d = mjx.kinematics(m, d)
-    d = mjx.com_pos(m, d)
-    d = mjx.com_vel(m, d)
+    with jax.default_matmul_precision("highest"):  # MJX's products as dots (FULL, above)
+        d = mjx.kinematics(m, d)
+        d = mjx.com_pos(m, d)
+        d = mjx.com_vel(m, d)
     e = chain_lib.entries
     return chain_lib.Frames(
         site_pos=e(d.site_xpos[plant.site_id]),
