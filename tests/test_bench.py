@@ -68,7 +68,11 @@ def test_the_closed_loop_runs_a_sweeps_program(small_run, monkeypatch):
 
     (row,) = small_run[1]["results"]
     assert row["closed_loop_lanes"] is None  # 2 rows: one vmap
-    lanes = lambda model, batch: bench.closed_loop_lanes(*bench.build(model, batch, 8)[1::2])  # noqa: E731
+
+    def lanes(model, batch):
+        _, setup, _, inst = bench.build(model, batch, 8)
+        return bench.closed_loop_lanes(setup, inst)
+
     assert lanes("gen3", 1024) == 256 and lanes("gen3_planar3", 4096) == 1024
     assert lanes("gen3_planar3", 256) == 0
     monkeypatch.setitem(sweep.PROGRAM_WIDTH, "cpu", ((None, 4),))

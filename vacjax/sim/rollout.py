@@ -178,7 +178,7 @@ def batched_run(setup, params_axes: Any = None, inst_axes: Any = None, *, device
     shared by all): on XLA:CPU an instance's rounding depends on its lane and on the vmap's
     width, so a fixed width makes its bits independent of how many rows a call holds, and a
     sub-batch whose intermediates stay in cache runs faster than one wide vmap (the 7-DoF arm
-    1.7× at 1024 rows on 256 lanes, docs/performance.md). ``metric_names``: return
+    1.3–1.7× at 1024 rows on 256 lanes, docs/performance.md). ``metric_names``: return
     only these metrics; the accumulators nothing returned depends on are then dead code that
     XLA removes from the loop (a sweep of three metrics runs ~1.5× faster on the CPU); the kept
     metrics agree with the full program's to float32 rounding (the smaller loop fuses

@@ -27,8 +27,9 @@ MAX_AUTO_CHUNK = 2048
 # chunk (lane = position in the chunk).
 # W is where the width-W program's cost per instance-step stops falling, by the most joints of
 # the sweep's arms, and no wider than the CPU's default call (AUTO_BATCH), which an
-# auto-sized chunk (up to MAX_AUTO_CHUNK) fills without padding. This project's 2-core x86-64 CPU, M closed-loop steps/s of `vacjax bench`'s
-# law, the widths compiled in one process and timed in turn (best of 5; 2026-12-18):
+# auto-sized chunk (up to MAX_AUTO_CHUNK) fills without padding. This project's 2-core x86-64
+# CPU, M closed-loop steps/s of `vacjax bench`'s law, the widths compiled in one process and
+# timed in turn (best of 5; 2026-12-18):
 # gen3_planar3 (4096 rows, 1000 steps) 64 lanes 1.51, 256: 2.27, 1024: 2.28, one vmap of all
 # 4096 2.43 — below ~256 lanes the step's few hundred kernels cost more to launch than to run;
 # the 7-DoF gen3 (1024 rows, 200 steps) 128: 0.30, 256: 0.32, 512: 0.27, one vmap 0.19 — wider
