@@ -1,0 +1,530 @@
+"""A jaxpr of one instance, evaluated on a block of instances laid out batch-minor.
+
+Every per-instance array of shape ``s`` becomes a numpy object array of shape ``s`` whose
+elements are jax values of shape ``(lanes,)`` — one value per instance — or ``()`` where the
+value is the same for every instance (a constant, the step counter). Every primitive then acts
+element by element on the lanes: a 3×3 product is nine sums of three lane-wise products. That
+is the shape a GPU kernel wants (:mod:`vacjax.sim.fused` runs it inside one Pallas kernel, a
+whole horizon per block with the state on chip), and it is a plain jax program, so it also runs
+and is tested on the CPU.
+
+Arrays too large to keep element by element (a carry's histogram) stay in memory as a
+:class:`Memory` — rows of a ``(size, lanes)`` ref — and are read and updated in place; the
+evaluator checks that an updated array's old value is never read again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.extend import core as jcore
+
+# Primitives that act element by element (operands of equal shape, or scalars broadcast).
+ELEMENTWISE = frozenset("""
+    abs acos acosh add and asin asinh atan atan2 atanh cbrt ceil clamp convert_element_type cos
+    cosh div eq erf erf_inv exp exp2 expm1 floor ge gt imag integer_pow is_finite le lgamma log
+    log1p logistic lt max min mul ne neg nextafter not or pow real reduce_precision rem round
+    rsqrt select_n shift_left shift_right_arithmetic shift_right_logical sign sin sinh sqrt
+    square sub tan tanh xor population_count
+""".split())
+
+# Primitives that pass their operands through (data movement, or a hint to one compiler).
+IDENTITY = frozenset({"optimization_barrier", "copy", "copy_p"})
+
+# Primitives that call one inner jaxpr on their operands.
+CALLS = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr",
+         "custom_jvp_call": "call_jaxpr", "custom_vjp_call": "call_jaxpr",
+         "custom_vjp_call_jaxpr": "fun_jaxpr", "remat": "jaxpr", "checkpoint": "jaxpr",
+         "custom_lin": None}
+
+MAX_UNROLLED_SCAN = 256  # a scan inside the step is unrolled element by element; longer is refused
+
+
+class Unsupported(NotImplementedError):
+    """The step uses something the batch-minor evaluator does not handle (names it)."""
+
+
+@dataclasses.dataclass
+class Memory:
+    """A per-instance array kept in a ``(size, lanes)`` ref instead of element by element.
+
+    ``read(rows)`` / ``write(rows, values)`` take a lane vector of flat row indices.
+    ``version`` guards the in-place update: every update makes a new Memory and retires the
+    old one, whose value may then no longer be read."""
+
+    shape: tuple[int, ...]
+    dtype: Any
+    read: Callable
+    write: Callable
+    cell: list  # [current version], shared by every Memory of one ref
+    version: int = 0
+
+    def check(self, what: str) -> None:
+        if self.cell[0] != self.version:
+            raise Unsupported(f"{what}: reads an in-memory array after it was updated in place")
+
+    def updated(self) -> "Memory":
+        self.check("update")
+        self.cell[0] += 1
+        return dataclasses.replace(self, version=self.cell[0])
+
+
+def is_constant(x) -> bool:
+    return isinstance(x, (np.generic, np.ndarray, int, float, bool))
+
+
+def lanes_of(x) -> int | None:
+    """The lane count of an element (None for a uniform one)."""
+    shape = np.shape(x)
+    return shape[0] if shape else None
+
+
+def constant_array(value: Any) -> np.ndarray:
+    """A concrete array as an object array of numpy scalars."""
+    arr = np.asarray(value)
+    out = np.empty(arr.shape, object)
+    for idx in np.ndindex(arr.shape):
+        out[idx] = arr[idx]
+    return out
+
+
+def from_rows(rows: list, shape: tuple[int, ...]) -> np.ndarray:
+    """Elements in row-major order → an object array of ``shape``."""
+    out = np.empty((len(rows),), object)
+    for i, r in enumerate(rows):
+        out[i] = r
+    return out.reshape(shape)
+
+
+def rows(x: np.ndarray) -> list:
+    """An object array's elements in row-major order."""
+    return list(np.asarray(x, object).reshape(-1))
+
+
+# ------------------------------------------------------------------------------------------
+# One primitive on elements
+# ------------------------------------------------------------------------------------------
+
+
+def _bind(prim, vals: list, params: dict):
+    """``prim`` on one element of each operand: on numpy constants folded at trace time, else
+    on lane vectors (uniform operands broadcast to the lanes)."""
+    if all(is_constant(v) for v in vals):
+        with jax.ensure_compile_time_eval():
+            out = prim.bind(*[jnp.asarray(v) for v in vals], **params)
+        return np.asarray(out)[()] if not prim.multiple_results else [np.asarray(o)[()] for o in out]
+    n = max((lanes_of(v) or 0) for v in vals)
+    if n:
+        vals = [v if lanes_of(v) == n else jnp.broadcast_to(jnp.asarray(v), (n,)) for v in vals]
+    else:
+        vals = [jnp.asarray(v) for v in vals]
+    return prim.bind(*vals, **params)
+
+
+def _elementwise(prim, args: list, params: dict, out_aval) -> np.ndarray:
+    shape = tuple(out_aval.shape)
+    args = [np.broadcast_to(a, shape) for a in args]
+    out = np.empty(shape, object)
+    for idx in np.ndindex(shape):
+        out[idx] = _bind(prim, [a[idx] for a in args], params)
+    return out
+
+
+def _fold(fn, elems: list):
+    acc = elems[0]
+    for e in elems[1:]:
+        acc = fn(acc, e)
+    return acc
+
+
+def _binary(name: str) -> Callable:
+    prim = {"add": lax.add_p, "max": lax.max_p, "min": lax.min_p, "or": lax.or_p,
+            "and": lax.and_p, "mul": lax.mul_p}[name]
+    return lambda a, b: _bind(prim, [a, b], {})
+
+
+def _reduce(op: str, x: np.ndarray, axes, aval) -> np.ndarray:
+    axes = tuple(axes)
+    keep = [d for d in range(x.ndim) if d not in axes]
+    moved = np.transpose(x, keep + list(axes)).reshape([x.shape[d] for d in keep] + [-1])
+    out = np.empty(moved.shape[:-1], object)
+    fn = _binary(op)
+    for idx in np.ndindex(out.shape):
+        out[idx] = _fold(fn, list(moved[idx]))
+    return out
+
+
+def _arg_reduce(x: np.ndarray, axes, index_dtype, largest: bool) -> np.ndarray:
+    (axis,) = axes
+    moved = np.moveaxis(x, axis, -1)
+    out = np.empty(moved.shape[:-1], object)
+    better = lax.gt_p if largest else lax.lt_p
+    for idx in np.ndindex(out.shape):
+        best, at = moved[idx][0], np.asarray(0, index_dtype)[()]
+        for j, v in enumerate(list(moved[idx])[1:], start=1):
+            take = _bind(better, [v, best], {})
+            best = _bind(lax.select_n_p, [take, best, v], {})
+            at = _bind(lax.select_n_p, [take, at, np.asarray(j, index_dtype)[()]], {})
+        out[idx] = at
+    return out
+
+
+def _dot_general(lhs, rhs, dimension_numbers, preferred_element_type, **_) -> np.ndarray:
+    (lc, rc), (lb, rb) = dimension_numbers
+    lf = [d for d in range(lhs.ndim) if d not in lc and d not in lb]
+    rf = [d for d in range(rhs.ndim) if d not in rc and d not in rb]
+    L = np.transpose(lhs, list(lb) + lf + list(lc))
+    R = np.transpose(rhs, list(rb) + list(rc) + rf)
+    nb, nl, nc = len(lb), len(lf), len(lc)
+    bshape, lshape = L.shape[:nb], L.shape[nb:nb + nl]
+    cshape, rshape = L.shape[nb + nl:], R.shape[nb + nc:]
+    out = np.empty(bshape + lshape + rshape, object)
+    cvt = lambda v: v if preferred_element_type is None else _bind(  # noqa: E731
+        lax.convert_element_type_p, [v], {"new_dtype": preferred_element_type,
+                                          "weak_type": False, "sharding": None})
+    for b in np.ndindex(bshape):
+        for i in np.ndindex(lshape):
+            for j in np.ndindex(rshape):
+                terms = [_bind(lax.mul_p, [cvt(L[b + i + c]), cvt(R[b + c + j])], {})
+                         for c in np.ndindex(cshape)]
+                out[b + i + j] = _fold(_binary("add"), terms)
+    return out
+
+
+def _static_positions(shape, fn: Callable) -> np.ndarray:
+    """``fn`` applied to the flat positions of an array of ``shape`` (int32): where each output
+    element of a gather with constant indices comes from."""
+    pos = np.arange(max(math.prod(shape), 1), dtype=np.int32)[:math.prod(shape)].reshape(shape)
+    with jax.ensure_compile_time_eval():
+        return np.asarray(fn(jnp.asarray(pos)))
+
+
+def _gather(operand, indices, **params) -> np.ndarray:
+    if all(is_constant(v) for v in rows(indices)):
+        idx = np.asarray([np.asarray(v) for v in rows(indices)]).reshape(indices.shape)
+        idx = idx.astype(np.int32) if idx.size else np.zeros(indices.shape, np.int32)
+        at = _static_positions(operand.shape, lambda p: lax.gather_p.bind(
+            p, jnp.asarray(idx), **{**params, "fill_value": -1}))
+        flat = rows(operand)
+        out = np.empty(at.shape, object)
+        for k in np.ndindex(at.shape):
+            out[k] = flat[at[k]] if at[k] >= 0 else np.zeros((), operand_dtype(flat))[()]
+        return out
+    dn = params["dimension_numbers"]
+    if (operand.ndim == 1 and indices.shape[-1] == 1 and dn.collapsed_slice_dims == (0,)
+            and dn.offset_dims == () and dn.start_index_map == (0,)):
+        # a per-lane index into a short vector: a select over its elements
+        out = np.empty(indices.shape[:-1], object)
+        flat = rows(operand)
+        for k in np.ndindex(out.shape):
+            i = indices[k + (0,)]
+            i = _bind(lax.clamp_p, [np.int32(0), _convert(i, np.int32), np.int32(len(flat) - 1)],
+                      {})
+            out[k] = _select_by_index(i, flat)
+        return out
+    raise Unsupported(f"gather with per-instance indices and dimension numbers {dn}")
+
+
+def operand_dtype(flat: list):
+    return np.asarray(flat[0]).dtype if is_constant(flat[0]) else flat[0].dtype
+
+
+def _convert(x, dtype):
+    return _bind(lax.convert_element_type_p, [x], {"new_dtype": np.dtype(dtype),
+                                                  "weak_type": False, "sharding": None})
+
+
+def _select_by_index(i, elems: list):
+    """``elems[i]`` for a per-lane integer ``i`` (a select over the candidates)."""
+    out = elems[0]
+    for j, e in enumerate(elems[1:], start=1):
+        hit = _bind(lax.eq_p, [i, np.int32(j)], {})
+        out = _bind(lax.select_n_p, [hit, out, e], {})
+    return out
+
+
+def _scatter(prim_name, operand, indices, updates, *, dimension_numbers, mode, **_):
+    dn = dimension_numbers
+    simple = (indices.shape[-1:] == (1,) and dn.inserted_window_dims == (0,)
+              and dn.scatter_dims_to_operand_dims == (0,) and dn.update_window_dims == ())
+    if not simple or len(operand.shape) != 1:
+        raise Unsupported(f"{prim_name} with dimension numbers {dn}")
+    combine = {"scatter-add": lax.add_p, "scatter_add": lax.add_p, "scatter": None}[prim_name]
+    size = operand.shape[0]
+    for k in np.ndindex(indices.shape[:-1]):
+        i = _convert(indices[k + (0,)], np.int32)
+        u = updates[k]
+        inside = _bind(lax.and_p, [_bind(lax.ge_p, [i, np.int32(0)], {}),
+                                   _bind(lax.lt_p, [i, np.int32(size)], {})], {})
+        if isinstance(operand, Memory):
+            operand.check(prim_name)
+            row = _bind(lax.clamp_p, [np.int32(0), i, np.int32(size - 1)], {})
+            old = operand.read(row)
+            new = u if combine is None else _bind(combine, [old, u], {})
+            operand.write(row, _bind(lax.select_n_p, [inside, old, new], {}))
+            operand = operand.updated()
+        else:
+            operand = np.array(operand, object)
+            for j in range(size):
+                hit = _bind(lax.and_p, [inside, _bind(lax.eq_p, [i, np.int32(j)], {})], {})
+                new = u if combine is None else _bind(combine, [operand[j], u], {})
+                operand[j] = _bind(lax.select_n_p, [hit, operand[j], new], {})
+    return operand
+
+
+def _dynamic_slice(operand, *starts, slice_sizes):
+    if all(is_constant(s) for s in starts):
+        begin = [int(np.clip(int(s), 0, d - n)) for s, d, n in zip(starts, operand.shape,
+                                                                    slice_sizes)]
+        return operand[tuple(slice(b, b + n) for b, n in zip(begin, slice_sizes))]
+    if operand.ndim == 1:
+        (s,) = starts
+        s = _bind(lax.clamp_p, [np.int32(0), _convert(s, np.int32),
+                                np.int32(operand.shape[0] - slice_sizes[0])], {})
+        flat = rows(operand)
+        return from_rows([_select_by_index(_bind(lax.add_p, [s, np.int32(j)], {}), flat)
+                          for j in range(slice_sizes[0])], tuple(slice_sizes))
+    raise Unsupported(f"dynamic_slice of a {operand.shape} array at per-instance offsets")
+
+
+def _dynamic_update_slice(operand, update, *starts):
+    if all(is_constant(s) for s in starts):
+        begin = [int(np.clip(int(s), 0, d - n)) for s, d, n in zip(starts, operand.shape,
+                                                                    update.shape)]
+        out = np.array(operand, object)
+        out[tuple(slice(b, b + n) for b, n in zip(begin, update.shape))] = update
+        return out
+    if operand.ndim == 1:
+        (s,) = starts
+        s = _bind(lax.clamp_p, [np.int32(0), _convert(s, np.int32),
+                                np.int32(operand.shape[0] - update.shape[0])], {})
+        out = np.array(operand, object)
+        for j in range(operand.shape[0]):
+            new = operand[j]
+            for u in range(update.shape[0]):
+                hit = _bind(lax.eq_p, [_bind(lax.add_p, [s, np.int32(u)], {}), np.int32(j)], {})
+                new = _bind(lax.select_n_p, [hit, new, update[u]], {})
+            out[j] = new
+        return out
+    raise Unsupported(f"dynamic_update_slice of a {operand.shape} array at per-instance offsets")
+
+
+def _broadcast_in_dim(x, shape, broadcast_dimensions, **_):
+    expanded = [1] * len(shape)
+    for src, dst in enumerate(broadcast_dimensions):
+        expanded[dst] = x.shape[src]
+    return np.array(np.broadcast_to(np.reshape(x, expanded), tuple(shape)), object)
+
+
+def _iota(dtype, shape, dimension, **_):
+    idx = np.arange(shape[dimension], dtype=dtype)
+    expanded = [1] * len(shape)
+    expanded[dimension] = shape[dimension]
+    return constant_array(np.broadcast_to(idx.reshape(expanded), tuple(shape)))
+
+
+def _cumulative(op: str, x, axis, reverse):
+    fn = _binary(op)
+    moved = np.moveaxis(np.array(x, object), axis, -1)
+    out = np.empty(moved.shape, object)
+    for idx in np.ndindex(moved.shape[:-1]):
+        seq = list(moved[idx])[::-1] if reverse else list(moved[idx])
+        acc, res = None, []
+        for v in seq:
+            acc = v if acc is None else fn(acc, v)
+            res.append(acc)
+        out[idx] = res[::-1] if reverse else res
+    return np.moveaxis(out, -1, axis)
+
+
+def _pad(x, value, padding_config):
+    out = x
+    for axis, (lo, hi, interior) in enumerate(padding_config):
+        if lo < 0 or hi < 0:
+            raise Unsupported("pad with negative padding")
+        parts = []
+        moved = np.moveaxis(out, axis, 0)
+        fill = np.empty((1,) + moved.shape[1:], object)
+        fill.fill(value)
+        for i in range(moved.shape[0]):
+            parts.append(moved[i:i + 1])
+            if i < moved.shape[0] - 1:
+                parts.extend([fill] * interior)
+        parts = [fill] * lo + parts + [fill] * hi
+        out = np.moveaxis(np.concatenate(parts, axis=0), 0, axis)
+    return out
+
+
+def _platform_index(platforms, has_default=None, **_):
+    """Which branch of ``lax.platform_dependent`` runs: the GPU's, else the default."""
+    for i, group in enumerate(platforms):
+        if group is not None and any(p in ("cuda", "rocm", "gpu") for p in group):
+            return np.int32(i)
+    return np.int32(len(platforms) - 1 if platforms and platforms[-1] is None else len(platforms))
+
+
+# ------------------------------------------------------------------------------------------
+# The evaluator
+# ------------------------------------------------------------------------------------------
+
+
+def as_array(x, aval) -> np.ndarray | Memory:
+    if isinstance(x, (np.ndarray, Memory)) and (isinstance(x, Memory) or x.dtype == object):
+        return x
+    return constant_array(x)
+
+
+def eval_jaxpr(jaxpr: jcore.Jaxpr, consts: list, args: list) -> list:
+    """Evaluate ``jaxpr`` on batch-minor operands (object arrays or :class:`Memory`)."""
+    env: dict = {}
+
+    def read(v):
+        if isinstance(v, jcore.Literal):
+            return constant_array(np.asarray(v.val, v.aval.dtype))
+        x = env[v]
+        if isinstance(x, Memory):
+            x.check(str(v))
+        return x
+
+    for v, x in zip(jaxpr.constvars, consts):
+        env[v] = as_array(x, v.aval)
+    for v, x in zip(jaxpr.invars, args):
+        env[v] = as_array(x, v.aval)
+    for eqn in jaxpr.eqns:
+        ins = [read(v) for v in eqn.invars]
+        outs = apply(eqn, ins)
+        for v, o in zip(eqn.outvars, outs):
+            if not isinstance(v, jcore.DropVar):
+                env[v] = o
+    return [read(v) for v in jaxpr.outvars]
+
+
+def _closed(j) -> tuple[jcore.Jaxpr, list]:
+    return (j.jaxpr, list(j.consts)) if isinstance(j, jcore.ClosedJaxpr) else (j, [])
+
+
+def _no_memory(name: str, ins: list) -> None:
+    if any(isinstance(x, Memory) for x in ins):
+        raise Unsupported(f"{name} on an in-memory array")
+
+
+def apply(eqn, ins: list) -> list:
+    """One equation on batch-minor operands → its outputs."""
+    name, p = eqn.primitive.name, eqn.params
+    if name in IDENTITY:
+        return ins
+    if name in CALLS:
+        key = CALLS[name]
+        if key is None or key not in p:
+            raise Unsupported(f"primitive {name}")
+        inner, consts = _closed(p[key])
+        return eval_jaxpr(inner, consts, ins)
+    if name in ELEMENTWISE:
+        _no_memory(name, ins)
+        return [_elementwise(eqn.primitive, ins, p, eqn.outvars[0].aval)]
+    if name in ("scatter-add", "scatter_add", "scatter"):
+        _no_memory(name, ins[1:])
+        return [_scatter(name, *ins, **p)]
+    _no_memory(name, ins)
+    if name == "slice":
+        strides = p["strides"] or (1,) * len(p["start_indices"])
+        x = ins[0][tuple(slice(s, l, st) for s, l, st in zip(p["start_indices"],
+                                                             p["limit_indices"], strides))]
+        return [np.array(x, object)]
+    if name == "squeeze":
+        return [np.squeeze(ins[0], axis=tuple(p["dimensions"]))]
+    if name == "reshape":
+        return [np.reshape(ins[0], tuple(p["new_sizes"]))]
+    if name == "expand_dims":
+        return [np.expand_dims(ins[0], tuple(p["dimensions"]))]
+    if name == "broadcast_in_dim":
+        return [_broadcast_in_dim(ins[0], **p)]
+    if name == "transpose":
+        return [np.transpose(ins[0], tuple(p["permutation"]))]
+    if name == "rev":
+        return [np.flip(ins[0], axis=tuple(p["dimensions"]))]
+    if name == "concatenate":
+        return [np.concatenate(ins, axis=p["dimension"])]
+    if name == "stack":
+        return [np.stack(ins, axis=p["axis"])]
+    if name == "split":
+        edges = np.cumsum(p["sizes"])[:-1]
+        return list(np.split(ins[0], edges, axis=p["axis"]))
+    if name == "pad":
+        return [_pad(ins[0], ins[1][()], p["padding_config"])]
+    if name == "iota":
+        return [_iota(**p)]
+    if name in ("reduce_sum", "reduce_max", "reduce_min", "reduce_or", "reduce_and",
+                "reduce_prod"):
+        op = {"reduce_sum": "add", "reduce_max": "max", "reduce_min": "min",
+              "reduce_or": "or", "reduce_and": "and", "reduce_prod": "mul"}[name]
+        return [_reduce(op, ins[0], p["axes"], eqn.outvars[0].aval)]
+    if name in ("argmax", "argmin"):
+        return [_arg_reduce(ins[0], p["axes"], p["index_dtype"], name == "argmax")]
+    if name in ("cumsum", "cummax", "cummin", "cumprod"):
+        op = {"cumsum": "add", "cummax": "max", "cummin": "min", "cumprod": "mul"}[name]
+        return [_cumulative(op, ins[0], p["axis"], p["reverse"])]
+    if name == "dot_general":
+        return [_dot_general(*ins, **p)]
+    if name == "gather":
+        return [_gather(*ins, **p)]
+    if name == "dynamic_slice":
+        return [_dynamic_slice(ins[0], *[x[()] for x in ins[1:]], slice_sizes=p["slice_sizes"])]
+    if name == "dynamic_update_slice":
+        return [_dynamic_update_slice(ins[0], ins[1], *[x[()] for x in ins[2:]])]
+    if name == "platform_index":
+        return [constant_array(_platform_index(**p))]
+    if name == "cond":
+        return _cond(ins[0][()], ins[1:], p["branches"])
+    if name == "scan":
+        return _scan(ins, **p)
+    raise Unsupported(f"primitive {name}")
+
+
+def _cond(index, operands: list, branches) -> list:
+    """``lax.cond``/``switch``: a constant index picks its branch; otherwise every branch is
+    evaluated and each output element selected per lane (a lane's branch may differ from its
+    neighbour's)."""
+    if is_constant(index):
+        inner, consts = _closed(branches[int(np.clip(int(index), 0, len(branches) - 1))])
+        return eval_jaxpr(inner, consts, operands)
+    if any(isinstance(x, Memory) for x in operands):
+        raise Unsupported("cond with a per-instance branch over an in-memory array")
+    outs = [eval_jaxpr(*_closed(b), operands) for b in branches]
+    index = _bind(lax.clamp_p, [np.int32(0), _convert(index, np.int32),
+                                np.int32(len(branches) - 1)], {})
+    if len(branches) == 2:
+        index = _bind(lax.ne_p, [index, np.int32(0)], {})
+    result = []
+    for per_branch in zip(*outs):
+        shape = per_branch[0].shape
+        out = np.empty(shape, object)
+        for idx in np.ndindex(shape):
+            out[idx] = _bind(lax.select_n_p, [index] + [b[idx] for b in per_branch], {})
+        result.append(out)
+    return result
+
+
+def _scan(ins, *, jaxpr, num_consts, num_carry, length, reverse, **_):
+    if length > MAX_UNROLLED_SCAN:
+        raise Unsupported(f"scan of length {length} inside the step (at most "
+                          f"{MAX_UNROLLED_SCAN} are unrolled)")
+    inner, consts0 = _closed(jaxpr)
+    consts, carry, xs = ins[:num_consts], ins[num_consts:num_consts + num_carry], \
+        ins[num_consts + num_carry:]
+    ys = []
+    order = range(length - 1, -1, -1) if reverse else range(length)
+    for i in order:
+        out = eval_jaxpr(inner, consts0, consts + carry + [x[i] for x in xs])
+        carry, y = out[:num_carry], out[num_carry:]
+        ys.append(y)
+    if reverse:
+        ys = ys[::-1]
+    stacked = [np.stack([y[j] for y in ys]) if ys else None for j in range(len(ys[0]) if ys else 0)]
+    return list(carry) + stacked
