@@ -528,3 +528,32 @@ def _scan(ins, *, jaxpr, num_consts, num_carry, length, reverse, **_):
         ys = ys[::-1]
     stacked = [np.stack([y[j] for y in ys]) if ys else None for j in range(len(ys[0]) if ys else 0)]
     return list(carry) + stacked
+
+
+def vmap(fn: Callable) -> Callable:
+    """``jax.vmap(fn)`` computed batch-minor: ``fn`` of one instance traced once, evaluated
+    element by element on lane vectors (every argument batched on its leading axis). The
+    reference the tests hold this evaluator to, and a way to run one instance's code where
+    only elementwise operations are to be had."""
+
+    def batched(*args):
+        leaves, tree = jax.tree.flatten(args)
+        lanes = leaves[0].shape[0]
+        one = [jax.ShapeDtypeStruct(x.shape[1:], x.dtype) for x in leaves]
+        closed = jax.make_jaxpr(lambda *xs: fn(*jax.tree.unflatten(tree, xs)))(*one)
+        ins = []
+        for x in leaves:
+            arr = np.empty(x.shape[1:], object)
+            for idx in np.ndindex(arr.shape):
+                arr[idx] = x[(slice(None),) + idx]
+            ins.append(arr)
+        outs = eval_jaxpr(closed.jaxpr, closed.consts, ins)
+        flat = []
+        for o, v in zip(outs, closed.jaxpr.outvars):
+            elems = [jnp.broadcast_to(jnp.asarray(e, v.aval.dtype), (lanes,)) for e in rows(o)]
+            stacked = jnp.stack(elems, -1) if elems else jnp.zeros((lanes, 0), v.aval.dtype)
+            flat.append(stacked.reshape((lanes,) + tuple(v.aval.shape)))
+        return jax.tree.unflatten(jax.tree.structure(jax.eval_shape(fn, *jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), args))), flat)
+
+    return batched

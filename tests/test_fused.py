@@ -1,0 +1,144 @@
+"""The batch-minor evaluator (vacjax.sim.soa) and the fused closed-loop kernel
+(vacjax.sim.fused, through Pallas's interpreter on the CPU) against vmap and the XLA rollout."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vacjax.sim import fused, rollout, soa
+from vacjax.studies import bench
+
+# float32 arithmetic in another order than XLA's fusion: relative agreement of smooth metrics
+RTOL_F32 = 1e-3
+ATOL_F32 = 1e-6
+LANES = 5
+
+
+def _random(shape, seed, dtype=jnp.float32):
+    return jax.random.normal(jax.random.key(seed), (LANES,) + shape, dtype)
+
+
+def _agree(a, b, rtol=1e-5, atol=1e-6):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.shape == y.shape and x.dtype == y.dtype
+        if x.dtype.kind == "f":
+            np.testing.assert_allclose(y, x, rtol=rtol, atol=atol)
+        else:
+            np.testing.assert_array_equal(y, x)
+
+
+CASES = {
+    "matrix products": (lambda a, b: (a @ b, a.T @ b[:, 0], jnp.einsum("ij,jk->ik", b, a)),
+                        [(3, 3), (3, 3)]),
+    "reductions": (lambda a: (a.sum(0), a.max(), jnp.argmax(a[0]), jnp.cumsum(a, 1),
+                              jnp.any(a > 1.0)), [(4, 3)]),
+    "structure": (lambda a: (jnp.concatenate([a, a[::-1]]), jnp.pad(a, (1, 2)),
+                             jnp.stack([a, 2 * a], 1).reshape(-1), jnp.flip(a), a[1:3]), [(4,)]),
+    "transcendentals": (lambda a: (jnp.arctan2(a, 1.0 + a * a), jnp.tanh(a), jnp.exp(-a * a),
+                                   jnp.sign(a) * jnp.sqrt(jnp.abs(a)), jnp.floor(a) % 2.0),
+                        [(3,)]),
+    "select and where": (lambda a, b: (jnp.where(a > b, a, b), jnp.clip(a, -0.5, 0.5),
+                                       jnp.isfinite(a / b)), [(3,), (3,)]),
+    "per-lane gather": (lambda a, b: a[jnp.clip(jnp.round(b[0] * 2).astype(jnp.int32), 0, 5)],
+                        [(6,), (1,)]),
+    "per-lane scatter": (lambda a, b: a.at[jnp.clip(jnp.round(b[0] * 2).astype(jnp.int32), 0,
+                                                    5)].add(b[0]), [(6,), (1,)]),
+    "per-lane cond": (lambda a: jax.lax.cond(a[0] > 0.0, lambda x: x * 2.0, lambda x: -x, a),
+                      [(3,)]),
+    "scan inside": (lambda a: jax.lax.fori_loop(0, 5, lambda i, x: x @ x / 3.0 + i, a), [(2, 2)]),
+    "dynamic slice": (lambda a, b: jax.lax.dynamic_slice(
+        a, (jnp.clip(jnp.round(b[0] * 2).astype(jnp.int32), 0, 6),), (2,)), [(8,), (1,)]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_the_batch_minor_evaluator_equals_vmap(case):
+    fn, shapes = CASES[case]
+    args = [_random(s, i) for i, s in enumerate(shapes)]
+    _agree(jax.vmap(fn)(*args), soa.vmap(fn)(*args))
+
+
+def test_an_in_memory_array_is_updated_in_place_and_its_old_value_is_refused():
+    cell = {"a": jnp.zeros((8, LANES))}
+    lanes = jnp.arange(LANES)
+
+    def write(r, v):
+        cell["a"] = cell["a"].at[r, lanes].set(v)
+
+    mem = soa.Memory((8,), jnp.float32, lambda r: cell["a"][r, lanes], write, [0])
+    closed = jax.make_jaxpr(lambda h, i: h.at[i].add(1.0))(jnp.zeros(8), jnp.zeros((1,),
+                                                                                jnp.int32))
+    index = np.empty((1,), object)
+    index[0] = jnp.arange(LANES, dtype=jnp.int32) % 8
+    (new,) = soa.eval_jaxpr(closed.jaxpr, closed.consts, [mem, index])
+    assert isinstance(new, soa.Memory)
+    np.testing.assert_array_equal(np.asarray(cell["a"]).T, np.eye(8)[np.arange(LANES) % 8])
+    with pytest.raises(soa.Unsupported, match="after it was updated"):
+        soa.eval_jaxpr(closed.jaxpr, closed.consts, [mem, index])
+
+
+def test_an_unsupported_primitive_is_named():
+    fn = lambda a: jax.lax.while_loop(lambda x: x[0] < 3.0, lambda x: x + 1.0, a)  # noqa: E731
+    with pytest.raises(soa.Unsupported, match="while"):
+        soa.vmap(fn)(_random((2,), 0))
+
+
+def test_the_step_counter_is_uniform_and_the_state_is_not():
+    _, setup, params, inst = bench.build("gen3_planar3", 2, 4)
+    plant = rollout.plant_for(setup)
+    i1 = jax.tree.map(lambda x: x[0], inst)
+    init = lambda p, i: rollout.init_carry(setup, plant, p, i)  # noqa: E731
+    carry = init(params, i1)
+    body = jax.make_jaxpr(lambda p, i, c: rollout.advance(setup, plant, p, i, c)[0])(
+        params, i1, carry)
+    n_in = len(jax.tree.leaves((params, i1)))
+    uniform = fused._uniform_carry(body.jaxpr, jax.make_jaxpr(init)(params, i1).jaxpr, n_in,
+                                   len(jax.tree.leaves(carry)))
+    paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(carry)[0]]
+    assert [paths[i] for i in sorted(uniform)] == ["[0].k"]
+
+
+@pytest.fixture(scope="module")
+def planar_batch():
+    _, setup, params, inst = bench.build("gen3_planar3", 12, 150)
+    ref = rollout.batched_run(setup, None, rollout.all_batched(inst), metrics_only=True)(
+        params, inst)
+    return setup, params, inst, ref
+
+
+def _metrics_agree(ref, out):
+    assert sorted(out) == sorted(ref)
+    for k in ref:
+        r, s = np.asarray(ref[k]), np.asarray(out[k])
+        if r.dtype.kind == "f":
+            np.testing.assert_allclose(s, r, rtol=RTOL_F32, atol=ATOL_F32, equal_nan=True,
+                                       err_msg=k)
+        else:
+            np.testing.assert_array_equal(s, r, err_msg=k)
+
+
+def test_the_fused_kernel_equals_the_xla_rollout(planar_batch):
+    """Batch 12 in blocks of 8: two programs, the second padded."""
+    setup, params, inst, ref = planar_batch
+    out = fused.fused_run(setup, block=8, interpret=True)(params, inst)
+    _metrics_agree(ref, out)
+    assert np.asarray(out["diverged"]).sum() == 0
+
+
+def test_the_fused_kernel_takes_a_row_of_params_per_instance(planar_batch):
+    setup, params, inst, _ = planar_batch
+    gains = jnp.linspace(0.5, 2.0, 12)
+    rows = jax.tree.map(lambda x: jnp.broadcast_to(x, (12,) + jnp.shape(x)), params)
+    rows = dataclasses.replace(rows, K_c=rows.K_c * gains[:, None])
+    axes = rollout.batch_axes(params, {f.name for f in dataclasses.fields(params)})
+    ref = rollout.batched_run(setup, axes, rollout.all_batched(inst), metrics_only=True)(
+        rows, inst)
+    out = fused.fused_run(setup, block=8, interpret=True, params_batched=True)(rows, inst)
+    _metrics_agree(ref, out)
+    assert np.ptp(np.asarray(out["vel_rmse"])) > 0
