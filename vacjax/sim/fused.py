@@ -199,6 +199,11 @@ def _kernel(body_jaxpr, body_consts, in_specs, in_counts, carry_specs, carry_cou
     return kernel
 
 
+def available() -> bool:
+    """Whether the kernel can be compiled here (a GPU backend; elsewhere ``interpret=True``)."""
+    return jax.default_backend() == "gpu"
+
+
 def fused_run(setup: Setup, *, block: int = BLOCK, num_warps: int = NUM_WARPS,
               interpret: bool = False, metric_names: tuple[str, ...] | None = None,
               params_batched: bool = False) -> Callable:

@@ -15,7 +15,10 @@ batch × steps / run time, measured after a warm-up call and ``block_until_ready
   is measured on ``--ref-instances`` instances;
 * (d) ``mujoco.batch`` (C thread pool) for plant and believed model + the law vectorised in NumPy
   (:class:`vacjax.studies.reference.BatchPeer`);
-* (e) ``mujoco.batch`` physics alone, one ``step(nstep=steps)`` call (the native floor).
+* (e) ``mujoco.batch`` physics alone, one ``step(nstep=steps)`` call (the native floor);
+* (f) the same closed loop as (b) in one Pallas kernel per block of instances, the horizon on
+  chip (:mod:`vacjax.sim.fused`; on a GPU only), with its metrics' largest median relative
+  difference from (b)'s.
 
 Compile time (first call − steady call for (b); ``lower().compile()`` for (a)) and peak RSS are
 reported separately, with the device, date and versions. ``--scale`` prints throughput against
@@ -54,7 +57,7 @@ MODEL_OVERRIDES = {
 }
 # Per-instance randomisation (every Instance field batched, noise-free so (c)/(d) can follow).
 DIST = {"true_mass_jitter": 0.1, "model_error": 1.5, "force": "perturb", "q0_jitter": 0.05}
-PEERS = ("a", "b", "c", "d", "e")
+PEERS = ("a", "b", "c", "d", "e", "f")
 DEFAULT_BATCHES = {"gen3_planar3": (1, 64, 1024, 4096),
                    # the 7-DoF arm's 4096 row alone takes minutes on a 2-core CPU
                    "gen3": (1, 64, 1024)}
@@ -194,6 +197,36 @@ def prepare_closed_loop(setup, params, inst):
     return run, max(first - warm, 0.0), out[0]
 
 
+def prepare_fused(setup, params, inst):
+    """Compiled (f): ``(run, compile_s, metrics)``, timed as :func:`prepare_closed_loop`."""
+    import jax
+
+    from vacjax.sim import fused
+
+    fn = fused.fused_run(setup)
+    run = lambda: jax.block_until_ready(fn(params, inst))  # noqa: E731
+    t0 = time.perf_counter()
+    out = run()
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    run()
+    return run, max(first - (time.perf_counter() - t0), 0.0), out
+
+
+def metrics_difference(a: dict, b: dict) -> float:
+    """The largest over metrics of the median relative difference between two runs' values
+    (finite in both), and 1.0 where one run is finite and the other not."""
+    worst = 0.0
+    for k in a:
+        x, y = np.asarray(a[k], np.float64), np.asarray(b[k], np.float64)
+        fin = np.isfinite(x) & np.isfinite(y)
+        if np.any(np.isfinite(x) != np.isfinite(y)):
+            return 1.0
+        if fin.any():
+            worst = max(worst, float(np.median(np.abs(x - y)[fin] / (np.abs(x[fin]) + 1e-9))))
+    return worst
+
+
 def time_interleaved(runs: dict, repeat: int) -> dict[str, float]:
     """Best wall time of each ``runs[k]()`` over ``repeat`` rounds, the implementations taking
     turns within each round, so that drift in the machine's speed (a shared host) falls on all
@@ -250,6 +283,21 @@ def bench_one(model: str, batch: int, steps: int, skip: set[str], *, repeat: int
         runs["b"], row["compile_s"], metrics = prepare_closed_loop(setup, params, inst)
         compile_progress.log(f"compiled closed loop for {what} in {row['compile_s']:.1f} s")
         row["diverged_frac"] = float(np.mean(np.asarray(metrics["diverged"])))
+    if "f" not in skip:
+        from vacjax.sim import fused
+
+        if fused.available():
+            compile_progress.log(f"compiling (f) the fused kernel for {what} …")
+            try:
+                runs["f"], row["fused_compile_s"], fmetrics = prepare_fused(setup, params, inst)
+            except Exception as e:  # a step the kernel cannot take: the other columns stand
+                row["fused_error"] = f"{type(e).__name__}: {e}"[:500]
+                notes.append(f"(f) at batch {batch}: {row['fused_error']}")
+            else:
+                compile_progress.log(
+                    f"compiled the fused kernel in {row['fused_compile_s']:.1f} s")
+                if "b" not in skip:
+                    row["fused_metrics_rel_diff"] = metrics_difference(metrics, fmetrics)
     if runs:
         say(f"timing {', '.join(f'({k})' for k in runs)}, {repeat} rounds")
     best = time_interleaved(runs, repeat)
@@ -257,6 +305,7 @@ def bench_one(model: str, batch: int, steps: int, skip: set[str], *, repeat: int
         row["physics_steps_per_s"] = batch * steps / best["a"]
     if "b" in best:
         row["closed_loop_steps_per_s"] = batch * steps / best["b"]
+    row["fused_steps_per_s"] = batch * steps / best["f"] if "f" in best else None
     law = ref.law_from_vacjax(setup, jax_tree_numpy(params))
     insts = ref.instances_to_numpy(inst)
     with np.errstate(all="ignore"):
@@ -283,6 +332,8 @@ def bench_one(model: str, batch: int, steps: int, skip: set[str], *, repeat: int
                       ("ratio_batch_peer", "batch_peer_steps_per_s"),
                       ("ratio_batch_physics", "batch_physics_steps_per_s")):
         row[name] = b / row[key] if b and row[key] else None
+    f = row["fused_steps_per_s"]
+    row["ratio_fused"] = f / b if f and b else None
     row.setdefault("compile_s", None)
     row["peak_rss_mb"] = _rss_mb()
     return row
@@ -349,6 +400,8 @@ TABLE_COLUMNS = (
     ("ratio_reference", "b/c"),
     ("ratio_batch_peer", "b/d"),
     ("compile_s", "compile s"),
+    ("fused_steps_per_s", "(f) fused"),
+    ("ratio_fused", "f/b"),
     ("peak_rss_mb", "RSS MB"),
 )
 
@@ -628,7 +681,8 @@ def register(sub) -> None:
     p.add_argument("--json", default=None, metavar="FILE", help="write the results as JSON")
     p.add_argument("--skip", default="", type=_skip,
                    help="implementations to skip: a (mjx physics), b (vacjax), c (reference), "
-                        "d (mujoco.batch + NumPy), e (mujoco.batch physics)")
+                        "d (mujoco.batch + NumPy), e (mujoco.batch physics), f (fused kernel, GPU "
+                        "only)")
     p.add_argument("--repeat", type=int, default=3, help="timing rounds, (a) and (b) taking turns in each; best of each reported")
     p.add_argument("--ref-instances", type=int, default=0,
                    help="instances (c) runs (default 4 per core; its rate is batch-independent)")
