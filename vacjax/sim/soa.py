@@ -31,7 +31,7 @@ ELEMENTWISE = frozenset("""
     cosh div eq erf erf_inv exp exp2 expm1 floor ge gt imag integer_pow is_finite le lgamma log
     log1p logistic lt max min mul ne neg nextafter not or pow real reduce_precision rem round
     rsqrt select_n shift_left shift_right_arithmetic shift_right_logical sign sin sinh sqrt
-    square sub tan tanh xor population_count
+    square sub tan tanh xor population_count bitcast_convert_type
 """.split())
 
 # Primitives that pass their operands through (data movement, or a hint to one compiler).
@@ -73,6 +73,19 @@ class Memory:
         self.check("update")
         self.cell[0] += 1
         return dataclasses.replace(self, version=self.cell[0])
+
+
+@dataclasses.dataclass
+class Keys:
+    """A per-instance array of typed PRNG keys: ``base`` holds each key's raw words (an object
+    array of shape ``keys shape + impl.key_shape``); ``impl`` is the key's PRNG."""
+
+    base: np.ndarray
+    impl: Any
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return self.base.shape[:self.base.ndim - len(self.impl.key_shape)]
 
 
 def is_constant(x) -> bool:
@@ -205,8 +218,25 @@ def _static_positions(shape, fn: Callable) -> np.ndarray:
         return np.asarray(fn(jnp.asarray(pos)))
 
 
+def _one_indexed_dim(operand_shape, index_map, collapsed, window_shape):
+    """The operand dimension a gather/scatter indexes when it indexes one, with full windows
+    over every other dimension (a row of a delay line, a bin of a histogram); else None."""
+    if len(index_map) != 1 or tuple(collapsed) != tuple(index_map):
+        return None
+    (d,) = index_map
+    rest = tuple(n for i, n in enumerate(operand_shape) if i != d)
+    return d if tuple(window_shape) == rest else None
+
+
+def _clamped(i, size: int):
+    i = _convert(i, np.int32)
+    inside = _bind(lax.and_p, [_bind(lax.ge_p, [i, np.int32(0)], {}),
+                               _bind(lax.lt_p, [i, np.int32(size)], {})], {})
+    return _bind(lax.clamp_p, [np.int32(0), i, np.int32(size - 1)], {}), inside
+
+
 def _gather(operand, indices, **params) -> np.ndarray:
-    if all(is_constant(v) for v in rows(indices)):
+    if not isinstance(operand, Memory) and all(is_constant(v) for v in rows(indices)):
         idx = np.asarray([np.asarray(v) for v in rows(indices)]).reshape(indices.shape)
         idx = idx.astype(np.int32) if idx.size else np.zeros(indices.shape, np.int32)
         at = _static_positions(operand.shape, lambda p: lax.gather_p.bind(
@@ -217,18 +247,42 @@ def _gather(operand, indices, **params) -> np.ndarray:
             out[k] = flat[at[k]] if at[k] >= 0 else np.zeros((), operand_dtype(flat))[()]
         return out
     dn = params["dimension_numbers"]
-    if (operand.ndim == 1 and indices.shape[-1] == 1 and dn.collapsed_slice_dims == (0,)
-            and dn.offset_dims == () and dn.start_index_map == (0,)):
-        # a per-lane index into a short vector: a select over its elements
-        out = np.empty(indices.shape[:-1], object)
-        flat = rows(operand)
-        for k in np.ndindex(out.shape):
-            i = indices[k + (0,)]
-            i = _bind(lax.clamp_p, [np.int32(0), _convert(i, np.int32), np.int32(len(flat) - 1)],
-                      {})
-            out[k] = _select_by_index(i, flat)
+    sizes = params["slice_sizes"]
+    shape = tuple(operand.shape)
+    d = _one_indexed_dim(shape, dn.start_index_map, dn.collapsed_slice_dims,
+                         tuple(n for i, n in enumerate(sizes) if i != dn.start_index_map[0])) \
+        if len(dn.start_index_map) == 1 else None
+    if d is None or indices.shape[-1:] != (1,) or dn.operand_batching_dims:
+        raise Unsupported(f"gather with per-instance indices and dimension numbers {dn}")
+    window = tuple(n for i, n in enumerate(shape) if i != d)
+    if tuple(dn.offset_dims) != tuple(range(indices.ndim - 1, indices.ndim - 1 + len(window))):
+        raise Unsupported(f"gather with offset dims {dn.offset_dims}")
+    fill = params["mode"] == lax.GatherScatterMode.FILL_OR_DROP
+    out = np.empty(indices.shape[:-1] + window, object)
+    if isinstance(operand, Memory):
+        if d != 0:
+            raise Unsupported("gather along an inner dimension of an in-memory array")
+        operand.check("gather")
+        stride = math.prod(window)
+        for k in np.ndindex(indices.shape[:-1]):
+            i, inside = _clamped(indices[k + (0,)], shape[0])
+            base = _bind(lax.mul_p, [i, np.int32(stride)], {})
+            for w_flat, w in enumerate(np.ndindex(window)):
+                v = operand.read(_bind(lax.add_p, [base, np.int32(w_flat)], {}))
+                out[k + w] = _masked(v, inside) if fill else v
         return out
-    raise Unsupported(f"gather with per-instance indices and dimension numbers {dn}")
+    moved = np.moveaxis(operand, d, 0)
+    for k in np.ndindex(indices.shape[:-1]):
+        i, inside = _clamped(indices[k + (0,)], shape[d])
+        for w in np.ndindex(window):
+            v = _select_by_index(i, [moved[(j,) + w] for j in range(shape[d])])
+            out[k + w] = _masked(v, inside) if fill else v
+    return out
+
+
+def _masked(v, keep):
+    zero = np.zeros((), operand_dtype([v]))[()]
+    return _bind(lax.select_n_p, [keep, zero, v], {})
 
 
 def operand_dtype(flat: list):
@@ -250,69 +304,123 @@ def _select_by_index(i, elems: list):
 
 
 def _scatter(prim_name, operand, indices, updates, *, dimension_numbers, mode, **_):
+    """``scatter``/``scatter-add`` at per-instance indices into one indexed dimension: each
+    update lands on the element its lane's index names (a select per candidate), or, in
+    memory, is read, combined and written back at that row."""
     dn = dimension_numbers
-    simple = (indices.shape[-1:] == (1,) and dn.inserted_window_dims == (0,)
-              and dn.scatter_dims_to_operand_dims == (0,) and dn.update_window_dims == ())
-    if not simple or len(operand.shape) != 1:
+    shape = tuple(operand.shape)
+    batch = indices.shape[:-1]
+    window = tuple(updates.shape[len(batch):])
+    d = _one_indexed_dim(shape, dn.scatter_dims_to_operand_dims, dn.inserted_window_dims,
+                         window) if indices.shape[-1:] == (1,) else None
+    if d is None or dn.operand_batching_dims or tuple(dn.update_window_dims) != tuple(
+            range(len(batch), len(batch) + len(window))):
         raise Unsupported(f"{prim_name} with dimension numbers {dn}")
     combine = {"scatter-add": lax.add_p, "scatter_add": lax.add_p, "scatter": None}[prim_name]
-    size = operand.shape[0]
-    for k in np.ndindex(indices.shape[:-1]):
-        i = _convert(indices[k + (0,)], np.int32)
-        u = updates[k]
-        inside = _bind(lax.and_p, [_bind(lax.ge_p, [i, np.int32(0)], {}),
-                                   _bind(lax.lt_p, [i, np.int32(size)], {})], {})
-        if isinstance(operand, Memory):
+    drop = mode == lax.GatherScatterMode.FILL_OR_DROP
+    if isinstance(operand, Memory):
+        if d != 0:
+            raise Unsupported(f"{prim_name} along an inner dimension of an in-memory array")
+        stride = math.prod(window)
+        for k in np.ndindex(batch):
             operand.check(prim_name)
-            row = _bind(lax.clamp_p, [np.int32(0), i, np.int32(size - 1)], {})
-            old = operand.read(row)
-            new = u if combine is None else _bind(combine, [old, u], {})
-            operand.write(row, _bind(lax.select_n_p, [inside, old, new], {}))
+            i, inside = _clamped(indices[k + (0,)], shape[0])
+            base = _bind(lax.mul_p, [i, np.int32(stride)], {})
+            for w_flat, w in enumerate(np.ndindex(window)):
+                row = _bind(lax.add_p, [base, np.int32(w_flat)], {})
+                old = operand.read(row)
+                new = updates[k + w] if combine is None else _bind(combine, [old, updates[k + w]],
+                                                                   {})
+                operand.write(row, _bind(lax.select_n_p, [inside, old, new], {}) if drop else new)
             operand = operand.updated()
-        else:
-            operand = np.array(operand, object)
-            for j in range(size):
-                hit = _bind(lax.and_p, [inside, _bind(lax.eq_p, [i, np.int32(j)], {})], {})
-                new = u if combine is None else _bind(combine, [operand[j], u], {})
-                operand[j] = _bind(lax.select_n_p, [hit, operand[j], new], {})
-    return operand
+        return operand
+    out = np.moveaxis(np.array(operand, object), d, 0)
+    for k in np.ndindex(batch):
+        i, inside = _clamped(indices[k + (0,)], shape[d])
+        for j in range(shape[d]):
+            hit = _bind(lax.eq_p, [i, np.int32(j)], {})
+            if drop:
+                hit = _bind(lax.and_p, [inside, hit], {})
+            for w in np.ndindex(window):
+                old = out[(j,) + w]
+                new = updates[k + w] if combine is None else _bind(combine, [old, updates[k + w]],
+                                                                   {})
+                out[(j,) + w] = _bind(lax.select_n_p, [hit, old, new], {})
+    return np.moveaxis(out, 0, d)
+
+
+def _starts(starts, shape, sizes) -> list:
+    """Dynamic-slice offsets clamped as XLA clamps them (the window inside the array)."""
+    return [int(np.clip(int(s), 0, d - n)) if is_constant(s) else _bind(
+        lax.clamp_p, [np.int32(0), _convert(s, np.int32), np.int32(d - n)], {})
+        for s, d, n in zip(starts, shape, sizes)]
 
 
 def _dynamic_slice(operand, *starts, slice_sizes):
-    if all(is_constant(s) for s in starts):
-        begin = [int(np.clip(int(s), 0, d - n)) for s, d, n in zip(starts, operand.shape,
-                                                                    slice_sizes)]
-        return operand[tuple(slice(b, b + n) for b, n in zip(begin, slice_sizes))]
-    if operand.ndim == 1:
-        (s,) = starts
-        s = _bind(lax.clamp_p, [np.int32(0), _convert(s, np.int32),
-                                np.int32(operand.shape[0] - slice_sizes[0])], {})
-        flat = rows(operand)
-        return from_rows([_select_by_index(_bind(lax.add_p, [s, np.int32(j)], {}), flat)
-                          for j in range(slice_sizes[0])], tuple(slice_sizes))
-    raise Unsupported(f"dynamic_slice of a {operand.shape} array at per-instance offsets")
+    sizes = tuple(slice_sizes)
+    if isinstance(operand, Memory):
+        return _memory_window(operand, starts, sizes)
+    out = np.array(operand, object)
+    for d, s in enumerate(_starts(starts, operand.shape, sizes)):
+        moved = np.moveaxis(out, d, 0)
+        if isinstance(s, int):
+            out = np.moveaxis(moved[s:s + sizes[d]], 0, d)
+            continue
+        cut = np.empty((sizes[d],) + moved.shape[1:], object)
+        for j in range(sizes[d]):
+            at = _bind(lax.add_p, [s, np.int32(j)], {})
+            for w in np.ndindex(moved.shape[1:]):
+                cut[(j,) + w] = _select_by_index(at, [moved[(m,) + w]
+                                                      for m in range(moved.shape[0])])
+        out = np.moveaxis(cut, 0, d)
+    return out
+
+
+def _window_rows(operand: Memory, starts, sizes):
+    """Flat rows of a window of an in-memory array that starts at a (per-lane) row."""
+    shape = operand.shape
+    if tuple(sizes[1:]) != tuple(shape[1:]):
+        raise Unsupported("a dynamic window of an in-memory array narrower than its rows")
+    (s0, *rest) = _starts(starts, shape, sizes)
+    stride = math.prod(shape[1:])
+    base = np.int32(s0 * stride) if isinstance(s0, int) else _bind(
+        lax.mul_p, [s0, np.int32(stride)], {})
+    return [_bind(lax.add_p, [base, np.int32(r)], {}) for r in range(math.prod(sizes))]
+
+
+def _memory_window(operand: Memory, starts, sizes):
+    operand.check("dynamic_slice")
+    return from_rows([operand.read(r) for r in _window_rows(operand, starts, sizes)], sizes)
 
 
 def _dynamic_update_slice(operand, update, *starts):
-    if all(is_constant(s) for s in starts):
-        begin = [int(np.clip(int(s), 0, d - n)) for s, d, n in zip(starts, operand.shape,
-                                                                    update.shape)]
-        out = np.array(operand, object)
+    if isinstance(operand, Memory):
+        operand.check("dynamic_update_slice")
+        for r, v in zip(_window_rows(operand, starts, update.shape), rows(update)):
+            operand.write(r, v)
+        return operand.updated()
+    begin = _starts(starts, operand.shape, update.shape)
+    out = np.array(operand, object)
+    if all(isinstance(b, int) for b in begin):
         out[tuple(slice(b, b + n) for b, n in zip(begin, update.shape))] = update
         return out
-    if operand.ndim == 1:
-        (s,) = starts
-        s = _bind(lax.clamp_p, [np.int32(0), _convert(s, np.int32),
-                                np.int32(operand.shape[0] - update.shape[0])], {})
-        out = np.array(operand, object)
-        for j in range(operand.shape[0]):
-            new = operand[j]
-            for u in range(update.shape[0]):
-                hit = _bind(lax.eq_p, [_bind(lax.add_p, [s, np.int32(u)], {}), np.int32(j)], {})
-                new = _bind(lax.select_n_p, [hit, new, update[u]], {})
-            out[j] = new
-        return out
-    raise Unsupported(f"dynamic_update_slice of a {operand.shape} array at per-instance offsets")
+    for p in np.ndindex(operand.shape):
+        val = out[p]
+        for u in np.ndindex(update.shape):
+            hit = None
+            for b, ud, pd in zip(begin, u, p):
+                if isinstance(b, int):
+                    if b + ud != pd:
+                        hit = False
+                        break
+                    continue
+                h = _bind(lax.eq_p, [_bind(lax.add_p, [b, np.int32(ud)], {}), np.int32(pd)], {})
+                hit = h if hit is None else _bind(lax.and_p, [hit, h], {})
+            if hit is False:
+                continue
+            val = update[u] if hit is None else _bind(lax.select_n_p, [hit, val, update[u]], {})
+        out[p] = val
+    return out
 
 
 def _broadcast_in_dim(x, shape, broadcast_dimensions, **_):
@@ -374,8 +482,8 @@ def _platform_index(platforms, has_default=None, **_):
 # ------------------------------------------------------------------------------------------
 
 
-def as_array(x, aval) -> np.ndarray | Memory:
-    if isinstance(x, (np.ndarray, Memory)) and (isinstance(x, Memory) or x.dtype == object):
+def as_array(x, aval) -> np.ndarray | Memory | Keys:
+    if isinstance(x, (Memory, Keys)) or (isinstance(x, np.ndarray) and x.dtype == object):
         return x
     return constant_array(x)
 
@@ -419,6 +527,14 @@ def apply(eqn, ins: list) -> list:
     name, p = eqn.primitive.name, eqn.params
     if name in IDENTITY:
         return ins
+    if name == "threefry2x32":
+        return _threefry_eqn(ins)
+    if name == "iota_2x32_shape":  # a uint64 iota of ``shape`` as (high, low) uint32 words
+        count = np.arange(math.prod(p["shape"]), dtype=np.uint64).reshape(p["shape"])
+        return [constant_array((count >> np.uint64(32)).astype(np.uint32)),
+                constant_array((count & np.uint64(0xFFFFFFFF)).astype(np.uint32))]
+    if name.startswith("random_") or any(isinstance(x, Keys) for x in ins) and name not in CALLS:
+        return _keys_apply(eqn, ins)
     if name in CALLS:
         key = CALLS[name]
         if key is None or key not in p:
@@ -431,6 +547,15 @@ def apply(eqn, ins: list) -> list:
     if name in ("scatter-add", "scatter_add", "scatter"):
         _no_memory(name, ins[1:])
         return [_scatter(name, *ins, **p)]
+    if name == "gather":
+        _no_memory(name, ins[1:])
+        return [_gather(*ins, **p)]
+    if name == "dynamic_slice":
+        _no_memory(name, ins[1:])
+        return [_dynamic_slice(ins[0], *[x[()] for x in ins[1:]], slice_sizes=p["slice_sizes"])]
+    if name == "dynamic_update_slice":
+        _no_memory(name, ins[1:])
+        return [_dynamic_update_slice(ins[0], ins[1], *[x[()] for x in ins[2:]])]
     _no_memory(name, ins)
     if name == "slice":
         strides = p["strides"] or (1,) * len(p["start_indices"])
@@ -472,12 +597,6 @@ def apply(eqn, ins: list) -> list:
         return [_cumulative(op, ins[0], p["axis"], p["reverse"])]
     if name == "dot_general":
         return [_dot_general(*ins, **p)]
-    if name == "gather":
-        return [_gather(*ins, **p)]
-    if name == "dynamic_slice":
-        return [_dynamic_slice(ins[0], *[x[()] for x in ins[1:]], slice_sizes=p["slice_sizes"])]
-    if name == "dynamic_update_slice":
-        return [_dynamic_update_slice(ins[0], ins[1], *[x[()] for x in ins[2:]])]
     if name == "platform_index":
         return [constant_array(_platform_index(**p))]
     if name == "cond":
@@ -485,6 +604,142 @@ def apply(eqn, ins: list) -> list:
     if name == "scan":
         return _scan(ins, **p)
     raise Unsupported(f"primitive {name}")
+
+
+HANDLED = frozenset({
+    "scatter-add", "scatter_add", "scatter", "slice", "squeeze", "reshape", "expand_dims",
+    "broadcast_in_dim", "transpose", "rev", "concatenate", "stack", "split", "pad", "iota",
+    "reduce_sum", "reduce_max", "reduce_min", "reduce_or", "reduce_and", "reduce_prod",
+    "argmax", "argmin", "cumsum", "cummax", "cummin", "cumprod", "dot_general", "gather",
+    "dynamic_slice", "dynamic_update_slice", "platform_index", "cond", "scan",
+    "threefry2x32", "random_wrap", "random_unwrap", "random_split", "random_fold_in",
+    "random_bits", "iota_2x32_shape",
+}) | ELEMENTWISE | IDENTITY | frozenset(k for k, v in CALLS.items() if v)
+
+
+def unsupported(jaxpr: jcore.Jaxpr) -> set[str]:
+    """The primitives of ``jaxpr`` (and of the jaxprs inside it) this evaluator lacks."""
+    missing = set()
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name not in HANDLED:
+            missing.add(eqn.primitive.name)
+        for v in eqn.params.values():
+            for j in (v if isinstance(v, (tuple, list)) else [v]):
+                if isinstance(j, (jcore.ClosedJaxpr, jcore.Jaxpr)):
+                    missing |= unsupported(_closed(j)[0])
+    return missing
+
+
+# ------------------------------------------------------------------------------------------
+# Typed PRNG keys
+# ------------------------------------------------------------------------------------------
+
+_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+
+
+def threefry2x32(k1, k2, x1, x2):
+    """Threefry-2x32 with 20 rounds (Salmon et al. 2011), as ``jax.random``'s threefry PRNG
+    computes it, on uint32 elements."""
+    u32 = lambda v: np.uint32(v)  # noqa: E731
+    add = lambda a, b: _bind(lax.add_p, [a, b], {})  # noqa: E731
+    xor = lambda a, b: _bind(lax.xor_p, [a, b], {})  # noqa: E731
+
+    def rotl(v, r):
+        return _bind(lax.or_p, [_bind(lax.shift_left_p, [v, u32(r)], {}),
+                                _bind(lax.shift_right_logical_p, [v, u32(32 - r)], {})], {})
+
+    ks = [k1, k2, xor(xor(k1, k2), u32(0x1BD11BDA))]
+    x = [add(x1, ks[0]), add(x2, ks[1])]
+    for i in range(5):
+        for r in _ROTATIONS[i % 2]:
+            x[0] = add(x[0], x[1])
+            x[1] = xor(x[0], rotl(x[1], r))
+        x[0] = add(x[0], ks[(i + 1) % 3])
+        x[1] = add(add(x[1], ks[(i + 2) % 3]), u32(i + 1))
+    return x
+
+
+def _threefry_eqn(ins) -> list:
+    shape = np.broadcast_shapes(*[x.shape for x in ins])
+    ins = [np.broadcast_to(x, shape) for x in ins]
+    outs = [np.empty(shape, object), np.empty(shape, object)]
+    for idx in np.ndindex(shape):
+        a, b = threefry2x32(*[x[idx] for x in ins])
+        outs[0][idx], outs[1][idx] = a, b
+    return outs
+
+
+_KEY_FNS: dict = {}
+
+
+def _key_fn(name: str, impl, fn: Callable, avals: tuple) -> tuple[jcore.Jaxpr, list]:
+    """The jaxpr of ``fn`` (one key's raw words → raw words or bits), cached."""
+    key = (name, impl, avals)
+    if key not in _KEY_FNS:
+        closed = jax.make_jaxpr(fn)(*[jax.ShapeDtypeStruct(s, d) for s, d in avals])
+        _KEY_FNS[key] = (closed.jaxpr, list(closed.consts))
+    return _KEY_FNS[key]
+
+
+def _per_key(keys: Keys, name: str, fn: Callable, extra=(), out_key: bool = True):
+    """``fn(raw key, *extra element)`` for every key of ``keys``; its outputs stacked."""
+    impl = keys.impl
+    kshape = tuple(impl.key_shape)
+    results = {}
+    for idx in np.ndindex(keys.shape):
+        extras = [np.asarray(x, object)[idx] for x in extra]
+        avals = ((kshape, np.dtype(np.uint32)),) + tuple(
+            ((), np.dtype(operand_dtype([e]))) for e in extras)
+        jaxpr, consts = _key_fn(name, impl, fn, avals)
+        (results[idx],) = eval_jaxpr(jaxpr, consts, [keys.base[idx]] + [
+            from_rows([e], ()) for e in extras])
+    first = next(iter(results.values()))
+    out = np.empty(keys.shape + first.shape, object)
+    for idx, r in results.items():
+        out[idx] = r
+    return Keys(out, impl) if out_key else out
+
+
+def _keys_apply(eqn, ins: list) -> list:
+    name, p = eqn.primitive.name, eqn.params
+    if name == "random_wrap":
+        return [Keys(np.array(ins[0], object), p["impl"])]
+    if name == "random_unwrap":
+        return [ins[0].base]
+    if name == "random_split":
+        shape = tuple(p["shape"])
+        return [_per_key(ins[0], f"split{shape}", lambda k: ins[0].impl.split(k, shape))]
+    if name == "random_fold_in":
+        keys, msgs = ins
+        msgs = np.broadcast_to(msgs, keys.shape)
+        return [_per_key(keys, "fold_in", lambda k, m: keys.impl.fold_in(k, m), (msgs,))]
+    if name == "random_bits":
+        width, shape = p["bit_width"], tuple(p["shape"])
+        return [_per_key(ins[0], f"bits{width}{shape}",
+                         lambda k: ins[0].impl.random_bits(k, width, shape), out_key=False)]
+    keys = ins[0]
+    if not isinstance(keys, Keys) or any(isinstance(x, Keys) for x in ins[1:]):
+        raise Unsupported(f"{name} on PRNG keys")
+    trail = len(keys.impl.key_shape)
+    kshape = tuple(keys.impl.key_shape)
+    base = keys.base
+    if name == "slice":
+        strides = p["strides"] or (1,) * len(p["start_indices"])
+        out = base[tuple(slice(s, l, st) for s, l, st in zip(p["start_indices"],
+                                                             p["limit_indices"], strides))]
+    elif name == "squeeze":
+        out = np.squeeze(base, axis=tuple(p["dimensions"]))
+    elif name == "reshape":
+        out = np.reshape(base, tuple(p["new_sizes"]) + kshape)
+    elif name == "broadcast_in_dim":
+        rank = len(p["shape"])
+        out = _broadcast_in_dim(base, tuple(p["shape"]) + kshape, tuple(
+            p["broadcast_dimensions"]) + tuple(range(rank, rank + trail)))
+    elif name in IDENTITY:
+        return ins
+    else:
+        raise Unsupported(f"{name} on PRNG keys")
+    return [Keys(np.array(out, object), keys.impl)]
 
 
 def _cond(index, operands: list, branches) -> list:
