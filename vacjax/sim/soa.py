@@ -749,8 +749,10 @@ def _cond(index, operands: list, branches) -> list:
     if is_constant(index):
         inner, consts = _closed(branches[int(np.clip(int(index), 0, len(branches) - 1))])
         return eval_jaxpr(inner, consts, operands)
-    if any(isinstance(x, Memory) for x in operands):
-        raise Unsupported("cond with a per-instance branch over an in-memory array")
+    if any(isinstance(x, (Memory, Keys)) for x in operands):
+        raise Unsupported("cond with a traced branch index over in-memory arrays or PRNG keys")
+    if lanes_of(index) is None:
+        return _uniform_switch(index, operands, branches)
     outs = [eval_jaxpr(*_closed(b), operands) for b in branches]
     index = _bind(lax.clamp_p, [np.int32(0), _convert(index, np.int32),
                                 np.int32(len(branches) - 1)], {})
@@ -764,6 +766,35 @@ def _cond(index, operands: list, branches) -> list:
             out[idx] = _bind(lax.select_n_p, [index] + [b[idx] for b in per_branch], {})
         result.append(out)
     return result
+
+
+def _uniform_switch(index, operands: list, branches) -> list:
+    """A branch index the same in every lane (from the step counter): ``lax.switch`` runs the
+    one branch, its operands and results passed as flat lists of elements."""
+    shapes = [x.shape for x in operands]
+    elems = [e for x in operands for e in rows(x)]
+    lanes = next((lanes_of(e) for e in elems if lanes_of(e)), None)
+    out_avals = [v.aval for v in _closed(branches[0])[0].outvars]
+
+    def run(branch):
+        inner, consts = _closed(branch)
+
+        def fn(*flat):
+            it = iter(flat)
+            args = [from_rows([next(it) for _ in range(math.prod(sh))], sh) for sh in shapes]
+            outs = eval_jaxpr(inner, consts, args)
+            shape = (lanes,) if lanes else ()
+            return [jnp.broadcast_to(jnp.asarray(e, a.dtype), shape)
+                    for o, a in zip(outs, out_avals) for e in rows(o)]
+
+        return fn
+
+    index = _bind(lax.clamp_p, [np.int32(0), _convert(index, np.int32),
+                                np.int32(len(branches) - 1)], {})
+    flat = lax.switch(index, [run(b) for b in branches], *[jnp.asarray(e) for e in elems])
+    it = iter(flat)
+    return [from_rows([next(it) for _ in range(math.prod(a.shape))], tuple(a.shape))
+            for a in out_avals]
 
 
 def _scan(ins, *, jaxpr, num_consts, num_carry, length, reverse, **_):
