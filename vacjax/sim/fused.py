@@ -145,7 +145,7 @@ def _elements(ref, s: Leaf, lanes) -> np.ndarray:
 
 
 def _kernel(body_jaxpr, body_consts, in_specs, in_counts, carry_specs, carry_counts, n_mem,
-            n_steps: int, block: int) -> Callable:
+            n_steps: int, block: int, hoist: bool) -> Callable:
     in_groups, carry_groups = list(in_counts), list(carry_counts)
     carry_regs = [s for s in carry_specs if s.memory < 0]
 
@@ -166,8 +166,11 @@ def _kernel(body_jaxpr, body_consts, in_specs, in_counts, carry_specs, carry_cou
         def flat(arrays, specs):
             return [e for a, s in zip(arrays, specs) if s.memory < 0 for e in soa.rows(a)]
 
+        load = lambda: [_elements(in_refs[s.group], s, lanes) for s in in_specs]  # noqa: E731
+        hoisted = load() if hoist else None
+
         def body(_, regs):
-            inputs = [_elements(in_refs[s.group], s, lanes) for s in in_specs]
+            inputs = hoisted if hoist else load()
             carry, it = [], iter(regs)
             for s in carry_specs:
                 if s.memory >= 0:
@@ -206,16 +209,17 @@ def available() -> bool:
 
 def fused_run(setup: Setup, *, block: int = BLOCK, num_warps: int = NUM_WARPS,
               interpret: bool = False, metric_names: tuple[str, ...] | None = None,
-              params_batched: bool = False) -> Callable:
+              params_batched: bool = False, hoist: bool = False) -> Callable:
     """``fn(params, inst) -> metrics`` of a batch (``inst`` batched on every leaf, ``params``
     shared unless ``params_batched``), the horizon of every ``block`` instances in one kernel
-    program. Jitted and cached per arguments."""
-    key = ("fused", setup, block, num_warps, interpret, metric_names, params_batched)
+    program. ``hoist``: load the inputs once before the loop (held in registers) instead of
+    every step (from cache). Jitted and cached per arguments."""
+    key = ("fused", setup, block, num_warps, interpret, metric_names, params_batched, hoist)
     return programs.cached(key, lambda: jax.jit(_build(setup, block, num_warps, interpret,
-                                                       metric_names, params_batched)))
+                                                       metric_names, params_batched, hoist)))
 
 
-def _build(setup, block, num_warps, interpret, metric_names, params_batched):
+def _build(setup, block, num_warps, interpret, metric_names, params_batched, hoist):
     from jax.experimental import pallas as pl
 
     plant = rollout.plant_for(setup)
@@ -252,7 +256,7 @@ def _build(setup, block, num_warps, interpret, metric_names, params_batched):
         spec = lambda rows: pl.BlockSpec((rows, block), lambda b: (0, b))  # noqa: E731
         n_inputs = len(in_arrays) + len(c_arrays)
         kernel = _kernel(body.jaxpr, body.consts, in_specs, in_counts, carry_specs,
-                         carry_counts, n_mem, setup.n_steps, block)
+                         carry_counts, n_mem, setup.n_steps, block, hoist)
         from jax.experimental.pallas import triton as plt
 
         outs = pl.pallas_call(
