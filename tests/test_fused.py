@@ -142,3 +142,33 @@ def test_the_fused_kernel_takes_a_row_of_params_per_instance(planar_batch):
     out = fused.fused_run(setup, block=8, interpret=True, params_batched=True)(rows, inst)
     _metrics_agree(ref, out)
     assert np.ptp(np.asarray(out["vel_rmse"])) > 0
+
+
+def _scenario(name: str, lanes: int, steps: int):
+    from vacjax.setup import assemble, config, randomize
+
+    cfg = config.load(name, (), {})
+    setup = dataclasses.replace(assemble.setup_from_config(cfg, record_every=0), n_steps=steps)
+    inst = randomize.draw_batch(cfg, {}, randomize.cell_keys(0, 0, np.arange(lanes)))
+    return setup, assemble.params_from_config(cfg), inst
+
+
+def test_every_built_in_scenario_s_step_is_covered():
+    from vacjax.setup import scenarios
+
+    for name, _ in scenarios.list_scenarios():
+        setup, params, inst = _scenario(name, 1, 2)
+        plant = rollout.plant_for(setup)
+        i1 = jax.tree.map(lambda x: x[0], inst)
+        carry = rollout.init_carry(setup, plant, params, i1)
+        body = jax.make_jaxpr(lambda p, i, c: rollout.advance(setup, plant, p, i, c)[0])(
+            params, i1, carry)
+        assert soa.unsupported(body.jaxpr) == set(), name
+
+
+def test_the_fused_kernel_draws_the_sensor_noise_the_rollout_draws():
+    """paper-fig9: F/T and accelerometer noise from typed PRNG keys, a delay line in memory."""
+    setup, params, inst = _scenario("paper-fig9", 8, 200)
+    ref = rollout.batched_run(setup, None, rollout.all_batched(inst), metrics_only=True)(
+        params, inst)
+    _metrics_agree(ref, fused.fused_run(setup, block=8, interpret=True)(params, inst))
