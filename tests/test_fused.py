@@ -64,6 +64,18 @@ def test_the_batch_minor_evaluator_equals_vmap(case):
     _agree(jax.vmap(fn)(*args), soa.vmap(fn)(*args))
 
 
+def test_prng_keys_give_jax_random_s_bits():
+    def draw(raw, message):
+        key = jax.random.wrap_key_data(raw)
+        a, b = jax.random.split(jax.random.fold_in(key, message))
+        return jax.random.bits(a, (3,)), jax.random.normal(b, (2,)), jax.random.key_data(a)
+
+    raw = jax.vmap(lambda i: jax.random.key_data(jax.random.fold_in(jax.random.key(3), i)))(
+        jnp.arange(LANES))
+    message = jnp.arange(LANES, dtype=jnp.uint32) * 7
+    _agree(jax.vmap(draw)(raw, message), soa.vmap(draw)(raw, message), rtol=0.0, atol=0.0)
+
+
 def test_an_in_memory_array_is_updated_in_place_and_its_old_value_is_refused():
     cell = {"a": jnp.zeros((8, LANES))}
     lanes = jnp.arange(LANES)
@@ -144,12 +156,15 @@ def test_the_fused_kernel_takes_a_row_of_params_per_instance(planar_batch):
     assert np.ptp(np.asarray(out["vel_rmse"])) > 0
 
 
-def _scenario(name: str, lanes: int, steps: int):
+def _scenario(name: str, lanes: int, steps: int, dist=None):
+    """A built-in scenario cut to ``steps`` (its metrics' transient to a sixth of them)."""
     from vacjax.setup import assemble, config, randomize
 
     cfg = config.load(name, (), {})
+    cfg = cfg.replace(**{"sim.duration": steps * cfg["sim.dt"],
+                         "metrics.transient": steps * cfg["sim.dt"] / 6})
     setup = dataclasses.replace(assemble.setup_from_config(cfg, record_every=0), n_steps=steps)
-    inst = randomize.draw_batch(cfg, {}, randomize.cell_keys(0, 0, np.arange(lanes)))
+    inst = randomize.draw_batch(cfg, dist or {}, randomize.cell_keys(0, 0, np.arange(lanes)))
     return setup, assemble.params_from_config(cfg), inst
 
 
@@ -167,8 +182,12 @@ def test_every_built_in_scenario_s_step_is_covered():
 
 
 def test_the_fused_kernel_draws_the_sensor_noise_the_rollout_draws():
-    """paper-fig9: F/T and accelerometer noise from typed PRNG keys, a delay line in memory."""
-    setup, params, inst = _scenario("paper-fig9", 8, 200)
+    """paper-fig9 with the experiment's randomisation: F/T and accelerometer noise of
+    ~0.1 N and m/s² from typed PRNG keys (a wrong bit moves the metrics by tens of per cent)."""
+    from vacjax.setup.scenarios import paper
+
+    setup, params, inst = _scenario("paper-fig9", 8, 300, paper.distribution("paper-fig9"))
+    assert float(np.min(np.asarray(inst.ft_noise_std)[:, 0])) > 0.0
     ref = rollout.batched_run(setup, None, rollout.all_batched(inst), metrics_only=True)(
         params, inst)
     _metrics_agree(ref, fused.fused_run(setup, block=8, interpret=True)(params, inst))
