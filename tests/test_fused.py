@@ -191,3 +191,28 @@ def test_the_fused_kernel_draws_the_sensor_noise_the_rollout_draws():
     ref = rollout.batched_run(setup, None, rollout.all_batched(inst), metrics_only=True)(
         params, inst)
     _metrics_agree(ref, fused.fused_run(setup, block=8, interpret=True)(params, inst))
+
+
+def _triton_calls(setup, params, inst) -> int:
+    """Triton calls in the kernel's program lowered for cuda (lowering runs on any host, and
+    fails where a primitive of the kernel has no Triton rule)."""
+    from jax import export
+
+    exported = export.export(
+        fused.fused_run(setup), platforms=["cuda"],
+        disabled_checks=[export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")],
+    )(params, inst)
+    return exported.mlir_module().count("xla.gpu.triton")
+
+
+@pytest.mark.parametrize("model", ["gen3_planar3", "gen3"])
+def test_the_fused_kernel_lowers_to_one_triton_call_for_a_gpu(model):
+    _, setup, params, inst = bench.build(model, 256, 20)
+    assert _triton_calls(setup, params, inst) == 1
+
+
+def test_a_noisy_scenario_s_kernel_lowers_for_a_gpu():
+    from vacjax.setup.scenarios import paper
+
+    setup, params, inst = _scenario("paper-fig9", 256, 20, paper.distribution("paper-fig9"))
+    assert _triton_calls(setup, params, inst) == 1
