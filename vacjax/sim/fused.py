@@ -121,6 +121,20 @@ def _pack(leaves, specs, counts, lanes: int):
     return [jnp.concatenate(parts[g], axis=0) for g in counts], mems
 
 
+def _pack_shared(leaves, specs, counts) -> list:
+    """Leaves every instance shares → one 1-D array per dtype group, padded to a power of two
+    (a Triton block's length)."""
+    parts: dict = {g: [] for g in counts}
+    for x, s in zip(leaves, specs):
+        parts[s.group].append(jnp.reshape(jnp.asarray(x), (-1,)).astype(s.group))
+    out = []
+    for g in counts:
+        flat = jnp.concatenate(parts[g])
+        n = 1 << max(int(flat.shape[0]) - 1, 0).bit_length()
+        out.append(jnp.pad(flat, (0, n - flat.shape[0])))
+    return out
+
+
 def _unpack(groups: dict, mems: list, specs, lanes: int) -> list:
     out = []
     for s in specs:
@@ -144,13 +158,23 @@ def _elements(ref, s: Leaf, lanes) -> np.ndarray:
     return soa.from_rows(rows, s.shape)
 
 
-def _kernel(body_jaxpr, body_consts, in_specs, in_counts, carry_specs, carry_counts, n_mem,
-            n_steps: int, block: int, hoist: bool) -> Callable:
+def _shared_elements(ref, s: Leaf) -> np.ndarray:
+    """A leaf every instance shares (the Params of a batch that shares them) → scalars."""
+    rows = [ref[r] for r in range(s.row, s.row + s.size)]
+    return soa.from_rows([v != 0 if s.dtype == np.bool_ else v.astype(s.dtype) for v in rows],
+                         s.shape)
+
+
+def _kernel(body_jaxpr, body_consts, shared_specs, shared_counts, in_specs, in_counts,
+            carry_specs, carry_counts, n_mem, n_steps: int, block: int, hoist: bool) -> Callable:
+    shared_groups = list(shared_counts)
     in_groups, carry_groups = list(in_counts), list(carry_counts)
     carry_regs = [s for s in carry_specs if s.memory < 0]
 
     def kernel(*refs):
-        n_in, n_c = len(in_groups), len(carry_groups)
+        n_s, n_in, n_c = len(shared_groups), len(in_groups), len(carry_groups)
+        shared_refs = dict(zip(shared_groups, refs[:n_s]))
+        refs = refs[n_s:]
         in_refs = dict(zip(in_groups, refs[:n_in]))
         carry_in = dict(zip(carry_groups, refs[n_in:n_in + n_c]))
         outs = refs[n_in + n_c + n_mem:]
@@ -166,7 +190,8 @@ def _kernel(body_jaxpr, body_consts, in_specs, in_counts, carry_specs, carry_cou
         def flat(arrays, specs):
             return [e for a, s in zip(arrays, specs) if s.memory < 0 for e in soa.rows(a)]
 
-        load = lambda: [_elements(in_refs[s.group], s, lanes) for s in in_specs]  # noqa: E731
+        load = lambda: ([_shared_elements(shared_refs[s.group], s) for s in shared_specs]  # noqa: E731
+                        + [_elements(in_refs[s.group], s, lanes) for s in in_specs])
         hoisted = load() if hoist else None
 
         def body(_, regs):
@@ -237,9 +262,13 @@ def _build(setup, block, num_warps, interpret, metric_names, params_batched, hoi
         init_j = jax.make_jaxpr(init1)(p1, i1)
         in_avals = [v.aval for v in body.jaxpr.invars]
         n_in = len(jax.tree.leaves((p1, i1)))
-        carry_avals, in_only = in_avals[n_in:], in_avals[:n_in]
+        n_shared = 0 if params_batched else len(jax.tree.leaves(p1))
+        carry_avals = in_avals[n_in:]
         uniform = _uniform_carry(body.jaxpr, init_j.jaxpr, n_in, len(carry_avals))
-        in_specs, in_counts, _ = _layout(in_only, memory_ok=False)
+        # shared Params are scalars in the kernel: what depends on them alone is computed once
+        # per program, not per lane
+        shared_specs, shared_counts, _ = _layout(in_avals[:n_shared], memory_ok=False)
+        in_specs, in_counts, _ = _layout(in_avals[n_shared:n_in], memory_ok=False)
         carry_specs, carry_counts, n_mem = _layout(carry_avals, True, uniform)
 
         carry = jax.vmap(init1, in_axes=(0 if params_batched else None, 0))(params, inst)
@@ -247,30 +276,35 @@ def _build(setup, block, num_warps, interpret, metric_names, params_batched, hoi
         padded = -(-lanes // block) * block
         pad = lambda x: jnp.concatenate(  # noqa: E731
             [x, jnp.repeat(x[-1:], padded - lanes, axis=0)]) if padded > lanes else x
+        leaves = jax.tree.leaves((params, inst))
+        shared_arrays = _pack_shared(leaves[:n_shared], shared_specs, shared_counts)
         in_leaves = [jnp.broadcast_to(x, (lanes,) + s.shape) for x, s in
-                     zip(jax.tree.leaves((params, inst)), in_specs)]
+                     zip(leaves[n_shared:], in_specs)]
         in_arrays, _ = _pack([pad(x) for x in in_leaves], in_specs, in_counts, padded)
         c_arrays, mem_arrays = _pack([pad(x) for x in carry_leaves], carry_specs, carry_counts,
                                      padded)
 
         spec = lambda rows: pl.BlockSpec((rows, block), lambda b: (0, b))  # noqa: E731
-        n_inputs = len(in_arrays) + len(c_arrays)
-        kernel = _kernel(body.jaxpr, body.consts, in_specs, in_counts, carry_specs,
-                         carry_counts, n_mem, setup.n_steps, block, hoist)
+        whole = lambda n: pl.BlockSpec((n,), lambda b: (0,))  # noqa: E731
+        n_inputs = len(shared_arrays) + len(in_arrays) + len(c_arrays)
+        kernel = _kernel(body.jaxpr, body.consts, shared_specs, shared_counts, in_specs,
+                         in_counts, carry_specs, carry_counts, n_mem, setup.n_steps, block,
+                         hoist)
         from jax.experimental.pallas import triton as plt
 
         outs = pl.pallas_call(
             kernel,
             out_shape=[jax.ShapeDtypeStruct(a.shape, a.dtype) for a in c_arrays + mem_arrays],
             grid=(padded // block,),
-            in_specs=[spec(a.shape[0]) for a in in_arrays + c_arrays + mem_arrays],
+            in_specs=[whole(a.shape[0]) for a in shared_arrays]
+            + [spec(a.shape[0]) for a in in_arrays + c_arrays + mem_arrays],
             out_specs=[spec(a.shape[0]) for a in c_arrays + mem_arrays],
             input_output_aliases={n_inputs + j: len(c_arrays) + j
                                   for j in range(len(mem_arrays))},
             interpret=interpret,
             compiler_params=plt.CompilerParams(num_warps=num_warps, num_stages=1),
             name="vacjax_closed_loop",
-        )(*in_arrays, *c_arrays, *mem_arrays)
+        )(*shared_arrays, *in_arrays, *c_arrays, *mem_arrays)
         groups = dict(zip(carry_counts, outs[:len(c_arrays)]))
         final = _unpack(groups, list(outs[len(c_arrays):]), carry_specs, padded)
         state, acc = jax.tree.unflatten(carry_tree, [x[:lanes] for x in final])
