@@ -16,6 +16,10 @@ from vacjax.studies import bench
 # float32 arithmetic in another order than XLA's fusion: relative agreement of smooth metrics
 RTOL_F32 = 1e-3
 ATOL_F32 = 1e-6
+# The chatter metrics amplify float32 rounding (the sliding law switches on a sign): the XLA
+# rollout of gen3 at 8 × 60 steps on 2 lanes and as one vmap differs by 4.8 % in chatter_hf.
+CHATTER = ("chatter_hf", "chatter_tv")
+RTOL_CHATTER = 0.1
 LANES = 5
 
 
@@ -129,8 +133,8 @@ def _metrics_agree(ref, out):
     for k in ref:
         r, s = np.asarray(ref[k]), np.asarray(out[k])
         if r.dtype.kind == "f":
-            np.testing.assert_allclose(s, r, rtol=RTOL_F32, atol=ATOL_F32, equal_nan=True,
-                                       err_msg=k)
+            np.testing.assert_allclose(s, r, rtol=RTOL_CHATTER if k in CHATTER else RTOL_F32,
+                                       atol=ATOL_F32, equal_nan=True, err_msg=k)
         else:
             np.testing.assert_array_equal(s, r, err_msg=k)
 
@@ -216,3 +220,12 @@ def test_a_noisy_scenario_s_kernel_lowers_for_a_gpu():
 
     setup, params, inst = _scenario("paper-fig9", 256, 20, paper.distribution("paper-fig9"))
     assert _triton_calls(setup, params, inst) == 1
+
+
+@pytest.mark.slow
+def test_the_7_dof_fused_kernel_equals_the_xla_rollout():
+    """gen3: the 6-D task, its 6×6 AFC margin every tenth step (one branch of a switch)."""
+    _, setup, params, inst = bench.build("gen3", 8, 60)
+    ref = rollout.batched_run(setup, None, rollout.all_batched(inst), metrics_only=True)(
+        params, inst)
+    _metrics_agree(ref, fused.fused_run(setup, block=8, interpret=True)(params, inst))

@@ -35,13 +35,12 @@ ELEMENTWISE = frozenset("""
 """.split())
 
 # Primitives that pass their operands through (data movement, or a hint to one compiler).
-IDENTITY = frozenset({"optimization_barrier", "copy", "copy_p"})
+IDENTITY = frozenset({"optimization_barrier", "copy"})
 
 # Primitives that call one inner jaxpr on their operands.
 CALLS = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr",
          "custom_jvp_call": "call_jaxpr", "custom_vjp_call": "call_jaxpr",
-         "custom_vjp_call_jaxpr": "fun_jaxpr", "remat": "jaxpr", "checkpoint": "jaxpr",
-         "custom_lin": None}
+         "custom_vjp_call_jaxpr": "fun_jaxpr", "remat": "jaxpr", "checkpoint": "jaxpr"}
 
 MAX_UNROLLED_SCAN = 256  # a scan inside the step is unrolled element by element; longer is refused
 
@@ -536,10 +535,9 @@ def apply(eqn, ins: list) -> list:
     if name.startswith("random_") or any(isinstance(x, Keys) for x in ins) and name not in CALLS:
         return _keys_apply(eqn, ins)
     if name in CALLS:
-        key = CALLS[name]
-        if key is None or key not in p:
-            raise Unsupported(f"primitive {name}")
-        inner, consts = _closed(p[key])
+        if CALLS[name] not in p:
+            raise Unsupported(f"primitive {name} without its {CALLS[name]!r}")
+        inner, consts = _closed(p[CALLS[name]])
         return eval_jaxpr(inner, consts, ins)
     if name in ELEMENTWISE:
         _no_memory(name, ins)
@@ -614,7 +612,7 @@ HANDLED = frozenset({
     "dynamic_slice", "dynamic_update_slice", "platform_index", "cond", "scan",
     "threefry2x32", "random_wrap", "random_unwrap", "random_split", "random_fold_in",
     "random_bits", "iota_2x32_shape",
-}) | ELEMENTWISE | IDENTITY | frozenset(k for k, v in CALLS.items() if v)
+}) | ELEMENTWISE | IDENTITY | frozenset(CALLS)
 
 
 def unsupported(jaxpr: jcore.Jaxpr) -> set[str]:
