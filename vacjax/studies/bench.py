@@ -177,40 +177,36 @@ def closed_loop_lanes(setup, inst) -> int:
     return width if width and width < rows and rows % width == 0 else 0
 
 
-def prepare_closed_loop(setup, params, inst):
-    """Compiled (b): ``(run, compile_s, metrics)``; the first call (compile + one run) is timed
-    and the compile time is that minus one warm run."""
+def _first_and_warm(fn, *args):
+    """``(run, compile_s, first output)`` of a jitted ``fn(*args)``: the first call (compile +
+    one run) is timed and the compile time is that minus one warm run."""
     import jax
 
-    from vacjax.sim import rollout
-
-    axes = rollout.all_batched(inst)
-    fn = rollout.batched_run(setup, None, axes, devices=closed_loop_devices(inst),
-                             lanes=closed_loop_lanes(setup, inst))
-    run = lambda: jax.block_until_ready(fn(params, inst))  # noqa: E731
-    t0 = time.perf_counter()
-    out = run()
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    run()
-    warm = time.perf_counter() - t0
-    return run, max(first - warm, 0.0), out[0]
-
-
-def prepare_fused(setup, params, inst):
-    """Compiled (f): ``(run, compile_s, metrics)``, timed as :func:`prepare_closed_loop`."""
-    import jax
-
-    from vacjax.sim import fused
-
-    fn = fused.fused_run(setup)
-    run = lambda: jax.block_until_ready(fn(params, inst))  # noqa: E731
+    run = lambda: jax.block_until_ready(fn(*args))  # noqa: E731
     t0 = time.perf_counter()
     out = run()
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
     run()
     return run, max(first - (time.perf_counter() - t0), 0.0), out
+
+
+def prepare_closed_loop(setup, params, inst):
+    """Compiled (b): ``(run, compile_s, metrics)``."""
+    from vacjax.sim import rollout
+
+    axes = rollout.all_batched(inst)
+    fn = rollout.batched_run(setup, None, axes, devices=closed_loop_devices(inst),
+                             lanes=closed_loop_lanes(setup, inst))
+    run, compile_s, out = _first_and_warm(fn, params, inst)
+    return run, compile_s, out[0]
+
+
+def prepare_fused(setup, params, inst):
+    """Compiled (f): ``(run, compile_s, metrics)``."""
+    from vacjax.sim import fused
+
+    return _first_and_warm(fused.fused_run(setup), params, inst)
 
 
 def metrics_difference(a: dict, b: dict) -> float:
