@@ -37,6 +37,11 @@ def _agree(a, b, rtol=1e-5, atol=1e-6):
             np.testing.assert_array_equal(y, x)
 
 
+def _index(b, n):
+    """A per-lane index in [0, n) from a random lane value."""
+    return jnp.clip(jnp.round(b[0] * 2).astype(jnp.int32), 0, n - 1)
+
+
 CASES = {
     "matrix products": (lambda a, b: (a @ b, a.T @ b[:, 0], jnp.einsum("ij,jk->ik", b, a)),
                         [(3, 3), (3, 3)]),
@@ -53,6 +58,8 @@ CASES = {
                         [(6,), (1,)]),
     "per-lane scatter": (lambda a, b: a.at[jnp.clip(jnp.round(b[0] * 2).astype(jnp.int32), 0,
                                                     5)].add(b[0]), [(6,), (1,)]),
+    "per-lane column": (lambda a, b: (a[:, _index(b, 4)], a.at[:, _index(b, 4)].set(b[1:]),
+                                      a.at[_index(b, 3)].add(1.0)), [(3, 4), (4,)]),
     "per-lane cond": (lambda a: jax.lax.cond(a[0] > 0.0, lambda x: x * 2.0, lambda x: -x, a),
                       [(3,)]),
     "scan inside": (lambda a: jax.lax.fori_loop(0, 5, lambda i, x: x @ x / 3.0 + i, a), [(2, 2)]),

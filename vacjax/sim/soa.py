@@ -254,9 +254,20 @@ def _gather(operand, indices, **params) -> np.ndarray:
     if d is None or indices.shape[-1:] != (1,) or dn.operand_batching_dims:
         raise Unsupported(f"gather with per-instance indices and dimension numbers {dn}")
     window = tuple(n for i, n in enumerate(shape) if i != d)
-    if tuple(dn.offset_dims) != tuple(range(indices.ndim - 1, indices.ndim - 1 + len(window))):
-        raise Unsupported(f"gather with offset dims {dn.offset_dims}")
-    fill = params["mode"] == lax.GatherScatterMode.FILL_OR_DROP
+    out = _gather_rows(operand, indices, d, window, params["mode"])
+    # (index dims…, window dims…) → the window at the output's offset dims
+    offset = [int(o) for o in dn.offset_dims]
+    order = [None] * out.ndim
+    for j, o in enumerate(offset):
+        order[o] = indices.ndim - 1 + j
+    rest = iter(range(indices.ndim - 1))
+    return np.transpose(out, [next(rest) if o is None else o for o in order])
+
+
+def _gather_rows(operand, indices, d: int, window, mode) -> np.ndarray:
+    """``operand`` at per-lane positions along its dimension ``d``: (index dims…, window…)."""
+    shape = tuple(operand.shape)
+    fill = mode == lax.GatherScatterMode.FILL_OR_DROP
     out = np.empty(indices.shape[:-1] + window, object)
     if isinstance(operand, Memory):
         if d != 0:
@@ -309,11 +320,13 @@ def _scatter(prim_name, operand, indices, updates, *, dimension_numbers, mode, *
     dn = dimension_numbers
     shape = tuple(operand.shape)
     batch = indices.shape[:-1]
+    # the updates as (scatter dims…, window dims…)
+    wd = tuple(int(d) for d in dn.update_window_dims)
+    updates = np.transpose(updates, [d for d in range(updates.ndim) if d not in wd] + list(wd))
     window = tuple(updates.shape[len(batch):])
     d = _one_indexed_dim(shape, dn.scatter_dims_to_operand_dims, dn.inserted_window_dims,
                          window) if indices.shape[-1:] == (1,) else None
-    if d is None or dn.operand_batching_dims or tuple(dn.update_window_dims) != tuple(
-            range(len(batch), len(batch) + len(window))):
+    if d is None or dn.operand_batching_dims or updates.shape[:len(batch)] != batch:
         raise Unsupported(f"{prim_name} with dimension numbers {dn}")
     combine = {"scatter-add": lax.add_p, "scatter_add": lax.add_p, "scatter": None}[prim_name]
     drop = mode == lax.GatherScatterMode.FILL_OR_DROP
@@ -516,6 +529,16 @@ def _closed(j) -> tuple[jcore.Jaxpr, list]:
     return (j.jaxpr, list(j.consts)) if isinstance(j, jcore.ClosedJaxpr) else (j, [])
 
 
+def _folded(eqn, ins: list) -> list:
+    """An equation on constants only (index tables, MJX's model data), evaluated at trace time."""
+    arrays = [np.asarray([np.asarray(e) for e in rows(x)]).reshape(x.shape).astype(v.aval.dtype)
+              if x.size else np.zeros(x.shape, v.aval.dtype) for x, v in zip(ins, eqn.invars)]
+    with jax.ensure_compile_time_eval():
+        out = eqn.primitive.bind(*[jnp.asarray(a) for a in arrays], **eqn.params)
+    outs = out if eqn.primitive.multiple_results else [out]
+    return [constant_array(np.asarray(o)) for o in outs]
+
+
 def _no_memory(name: str, ins: list) -> None:
     if any(isinstance(x, Memory) for x in ins):
         raise Unsupported(f"{name} on an in-memory array")
@@ -526,6 +549,9 @@ def apply(eqn, ins: list) -> list:
     name, p = eqn.primitive.name, eqn.params
     if name in IDENTITY:
         return ins
+    if ins and all(isinstance(x, np.ndarray) and all(is_constant(e) for e in rows(x))
+                   for x in ins) and not name.startswith("random_"):
+        return _folded(eqn, ins)
     if name == "threefry2x32":
         return _threefry_eqn(ins)
     if name == "iota_2x32_shape":  # a uint64 iota of ``shape`` as (high, low) uint32 words
@@ -597,6 +623,8 @@ def apply(eqn, ins: list) -> list:
         return [_dot_general(*ins, **p)]
     if name == "platform_index":
         return [constant_array(_platform_index(**p))]
+    if name == "tile":
+        return [np.tile(ins[0], tuple(p["reps"]))]
     if name == "cond":
         return _cond(ins[0][()], ins[1:], p["branches"])
     if name == "scan":
@@ -611,12 +639,14 @@ HANDLED = frozenset({
     "argmax", "argmin", "cumsum", "cummax", "cummin", "cumprod", "dot_general", "gather",
     "dynamic_slice", "dynamic_update_slice", "platform_index", "cond", "scan",
     "threefry2x32", "random_wrap", "random_unwrap", "random_split", "random_fold_in",
-    "random_bits", "iota_2x32_shape",
+    "random_bits", "iota_2x32_shape", "tile",
 }) | ELEMENTWISE | IDENTITY | frozenset(CALLS)
 
 
 def unsupported(jaxpr: jcore.Jaxpr) -> set[str]:
-    """The primitives of ``jaxpr`` (and of the jaxprs inside it) this evaluator lacks."""
+    """The primitives of ``jaxpr`` (and of the jaxprs inside it) this evaluator lacks. An
+    equation on constants alone is folded at trace time whatever its primitive (MJX sorts its
+    model's index tables), so a primitive listed here may still run."""
     missing = set()
     for eqn in jaxpr.eqns:
         if eqn.primitive.name not in HANDLED:
