@@ -236,3 +236,19 @@ def test_the_7_dof_fused_kernel_equals_the_xla_rollout():
     ref = rollout.batched_run(setup, None, rollout.all_batched(inst), metrics_only=True)(
         params, inst)
     _metrics_agree(ref, fused.fused_run(setup, block=8, interpret=True)(params, inst))
+
+
+@pytest.mark.slow
+def test_the_fused_kernel_runs_mjx_s_kinematics():
+    """plant.kinematics = "mjx": MJX's pipeline (its index tables folded at trace time)."""
+    from vacjax.setup import assemble, config, randomize
+
+    cfg = config.load("paper-fig8-leading", (), {"plant.kinematics": "mjx"})
+    cfg = cfg.replace(**{"sim.duration": 0.2, "metrics.transient": 0.03})
+    setup = dataclasses.replace(assemble.setup_from_config(cfg, record_every=0), n_steps=200)
+    params = assemble.params_from_config(cfg)
+    inst = randomize.draw_batch(cfg, {"true_mass_jitter": 0.1},
+                                randomize.cell_keys(0, 0, np.arange(8)))
+    ref = rollout.batched_run(setup, None, rollout.all_batched(inst), metrics_only=True)(
+        params, inst)
+    _metrics_agree(ref, fused.fused_run(setup, block=8, interpret=True)(params, inst))
