@@ -763,8 +763,6 @@ def _keys_apply(eqn, ins: list) -> list:
         rank = len(p["shape"])
         out = _broadcast_in_dim(base, tuple(p["shape"]) + kshape, tuple(
             p["broadcast_dimensions"]) + tuple(range(rank, rank + trail)))
-    elif name in IDENTITY:
-        return ins
     else:
         raise Unsupported(f"{name} on PRNG keys")
     return [Keys(np.array(out, object), keys.impl)]
