@@ -252,3 +252,19 @@ def test_the_fused_kernel_runs_mjx_s_kinematics():
     ref = rollout.batched_run(setup, None, rollout.all_batched(inst), metrics_only=True)(
         params, inst)
     _metrics_agree(ref, fused.fused_run(setup, block=8, interpret=True)(params, inst))
+
+
+def test_bad_kernel_arguments_are_named(planar_batch):
+    setup = planar_batch[0]
+    with pytest.raises(ValueError, match=r"block=100: expected a power of two"):
+        fused.fused_run(setup, block=100)
+    with pytest.raises(ValueError, match=r"unknown \['vel_rms'\]"):
+        fused.fused_run(setup, metric_names=("vel_rms",))
+
+
+def test_the_fused_kernel_returns_the_metrics_asked_for(planar_batch):
+    setup, params, inst, ref = planar_batch
+    out = fused.fused_run(setup, block=8, interpret=True, metric_names=("vel_rmse",
+                                                                       "diverged"))(params, inst)
+    assert sorted(out) == ["diverged", "vel_rmse"]
+    np.testing.assert_allclose(out["vel_rmse"], ref["vel_rmse"], rtol=RTOL_F32)

@@ -239,6 +239,14 @@ def fused_run(setup: Setup, *, block: int = BLOCK, num_warps: int = NUM_WARPS,
     shared unless ``params_batched``), the horizon of every ``block`` instances in one kernel
     program. ``hoist``: load the inputs once before the loop (held in registers) instead of
     every step (from cache). Jitted and cached per arguments."""
+    for name, value in (("block", block), ("num_warps", num_warps)):
+        if not isinstance(value, int) or value < 1 or value & (value - 1):
+            raise ValueError(f"fused_run {name}={value!r}: expected a power of two "
+                             "(a Triton block's length, warps per program)")
+    unknown = set(metric_names or ()) - set(met.METRIC_NAMES)
+    if unknown:
+        raise ValueError(f"fused_run metric_names: unknown {sorted(unknown)}; expected names "
+                         f"of vacjax.METRIC_NAMES")
     key = ("fused", setup, block, num_warps, interpret, metric_names, params_batched, hoist)
     return programs.cached(key, lambda: jax.jit(_build(setup, block, num_warps, interpret,
                                                        metric_names, params_batched, hoist)))
