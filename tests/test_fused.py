@@ -121,8 +121,7 @@ def test_the_step_counter_is_uniform_and_the_state_is_not():
     body = jax.make_jaxpr(lambda p, i, c: rollout.advance(setup, plant, p, i, c)[0])(
         params, i1, carry)
     n_in = len(jax.tree.leaves((params, i1)))
-    uniform = fused._uniform_carry(body.jaxpr, jax.make_jaxpr(init)(params, i1).jaxpr, n_in,
-                                   len(jax.tree.leaves(carry)))
+    uniform = fused._uniform_carry(body.jaxpr, jax.make_jaxpr(init)(params, i1).jaxpr, n_in)
     paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(carry)[0]]
     assert [paths[i] for i in sorted(uniform)] == ["[0].k"]
 

@@ -96,7 +96,7 @@ def _lane_inputs(jaxpr: jcore.Jaxpr, lane_in: list[bool]) -> list[bool]:
     return [is_lane(v) for v in jaxpr.outvars]
 
 
-def _uniform_carry(body: jcore.Jaxpr, init: jcore.Jaxpr, n_in: int, n_carry: int) -> set[int]:
+def _uniform_carry(body: jcore.Jaxpr, init: jcore.Jaxpr, n_in: int) -> set[int]:
     """Carry leaves the same in every lane at t = 0 and after every step (a fixed point)."""
     lane = _lane_inputs(init, [True] * len(init.invars))
     while True:
@@ -147,7 +147,7 @@ def _unpack(groups: dict, mems: list, specs, lanes: int) -> list:
     return out
 
 
-def _elements(ref, s: Leaf, lanes) -> np.ndarray:
+def _elements(ref, s: Leaf) -> np.ndarray:
     """A register leaf's rows of a packed ref → its batch-minor object array."""
     rows = []
     for r in range(s.row, s.row + s.size):
@@ -187,11 +187,8 @@ def _kernel(body_jaxpr, body_consts, shared_specs, shared_counts, in_specs, in_c
             return soa.Memory(s.shape, s.dtype, lambda r: ref[r, lanes],
                               lambda r, v: ref.__setitem__((r, lanes), v.astype(s.dtype)), [0])
 
-        def flat(arrays, specs):
-            return [e for a, s in zip(arrays, specs) if s.memory < 0 for e in soa.rows(a)]
-
         load = lambda: ([_shared_elements(shared_refs[s.group], s) for s in shared_specs]  # noqa: E731
-                        + [_elements(in_refs[s.group], s, lanes) for s in in_specs])
+                        + [_elements(in_refs[s.group], s) for s in in_specs])
         hoisted = load() if hoist else None
 
         def body(_, regs):
@@ -204,9 +201,10 @@ def _kernel(body_jaxpr, body_consts, shared_specs, shared_counts, in_specs, in_c
                     carry.append(soa.from_rows([next(it) for _ in range(s.size)], s.shape))
             new = soa.eval_jaxpr(body_jaxpr, body_consts, inputs + carry)
             out = []
-            for a, s, r in zip(new, carry_specs, [None] * len(carry_specs)):
+            for a, s, old in zip(new, carry_specs, carry):
                 if s.memory >= 0:
-                    if not isinstance(a, soa.Memory):
+                    # the step's new value of an in-memory leaf must be that leaf, updated
+                    if not (isinstance(a, soa.Memory) and a.cell is old.cell):
                         raise soa.Unsupported("an in-memory carry leaf is replaced, not updated")
                     continue
                 for e in soa.rows(a):
@@ -214,8 +212,8 @@ def _kernel(body_jaxpr, body_consts, shared_specs, shared_counts, in_specs, in_c
                     out.append(e if s.uniform else jnp.broadcast_to(e, (block,)))
             return out
 
-        init = flat([_elements(carry_in[s.group], s, lanes) for s in carry_regs], carry_regs)
-        init = [jnp.asarray(e) for e in init]
+        init = [jnp.asarray(e) for s in carry_regs
+                for e in soa.rows(_elements(carry_in[s.group], s))]
         final = jax.lax.fori_loop(0, n_steps, body, init)
         it = iter(final)
         for s in carry_regs:
@@ -272,7 +270,7 @@ def _build(setup, block, num_warps, interpret, metric_names, params_batched, hoi
         n_in = len(jax.tree.leaves((p1, i1)))
         n_shared = 0 if params_batched else len(jax.tree.leaves(p1))
         carry_avals = in_avals[n_in:]
-        uniform = _uniform_carry(body.jaxpr, init_j.jaxpr, n_in, len(carry_avals))
+        uniform = _uniform_carry(body.jaxpr, init_j.jaxpr, n_in)
         # shared Params are scalars in the kernel: what depends on them alone is computed once
         # per program, not per lane
         shared_specs, shared_counts, _ = _layout(in_avals[:n_shared], memory_ok=False)

@@ -161,7 +161,7 @@ def _binary(name: str) -> Callable:
     return lambda a, b: _bind(prim, [a, b], {})
 
 
-def _reduce(op: str, x: np.ndarray, axes, aval) -> np.ndarray:
+def _reduce(op: str, x: np.ndarray, axes) -> np.ndarray:
     axes = tuple(axes)
     keep = [d for d in range(x.ndim) if d not in axes]
     moved = np.transpose(x, keep + list(axes)).reshape([x.shape[d] for d in keep] + [-1])
@@ -481,7 +481,7 @@ def _pad(x, value, padding_config):
     return out
 
 
-def _platform_index(platforms, has_default=None, **_):
+def _platform_index(platforms, **_):
     """Which branch of ``lax.platform_dependent`` runs: the GPU's, else the default."""
     for i, group in enumerate(platforms):
         if group is not None and any(p in ("cuda", "rocm", "gpu") for p in group):
@@ -494,7 +494,7 @@ def _platform_index(platforms, has_default=None, **_):
 # ------------------------------------------------------------------------------------------
 
 
-def as_array(x, aval) -> np.ndarray | Memory | Keys:
+def as_array(x) -> np.ndarray | Memory | Keys:
     if isinstance(x, (Memory, Keys)) or (isinstance(x, np.ndarray) and x.dtype == object):
         return x
     return constant_array(x)
@@ -513,9 +513,9 @@ def eval_jaxpr(jaxpr: jcore.Jaxpr, consts: list, args: list) -> list:
         return x
 
     for v, x in zip(jaxpr.constvars, consts):
-        env[v] = as_array(x, v.aval)
+        env[v] = as_array(x)
     for v, x in zip(jaxpr.invars, args):
-        env[v] = as_array(x, v.aval)
+        env[v] = as_array(x)
     for eqn in jaxpr.eqns:
         ins = [read(v) for v in eqn.invars]
         outs = apply(eqn, ins)
@@ -613,7 +613,7 @@ def apply(eqn, ins: list) -> list:
                 "reduce_prod"):
         op = {"reduce_sum": "add", "reduce_max": "max", "reduce_min": "min",
               "reduce_or": "or", "reduce_and": "and", "reduce_prod": "mul"}[name]
-        return [_reduce(op, ins[0], p["axes"], eqn.outvars[0].aval)]
+        return [_reduce(op, ins[0], p["axes"])]
     if name in ("argmax", "argmin"):
         return [_arg_reduce(ins[0], p["axes"], p["index_dtype"], name == "argmax")]
     if name in ("cumsum", "cummax", "cummin", "cumprod"):
