@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
 import pytest
 
 import vacjax  # noqa: F401  (quiet mjx import)
@@ -256,3 +258,12 @@ def test_step_cost_is_per_instance(roofline_run):
     assert a["flops"] >= b["flops"] >= 0.95 * a["flops"]
     assert b["transcendentals"] == pytest.approx(a["transcendentals"], rel=0.2)
     assert b["state_bytes"] == a["state_bytes"]
+
+
+def test_metrics_difference_is_the_worst_median_relative_gap():
+    a = {"x": np.array([1.0, 2.0, 4.0]), "y": np.array([1.0, np.nan, 1.0])}
+    assert bench.metrics_difference(a, a) == 0.0
+    b = {"x": np.array([1.0, 2.2, 4.8]), "y": a["y"]}
+    assert abs(bench.metrics_difference(a, b) - 0.1) < 1e-9  # median of 0, 0.1, 0.2
+    c = {"x": a["x"], "y": np.array([1.0, 3.0, 1.0])}  # finite where the other is not
+    assert bench.metrics_difference(a, c) == 1.0
