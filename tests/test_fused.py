@@ -63,6 +63,9 @@ CASES = {
     "per-lane cond": (lambda a: jax.lax.cond(a[0] > 0.0, lambda x: x * 2.0, lambda x: -x, a),
                       [(3,)]),
     "scan inside": (lambda a: jax.lax.fori_loop(0, 5, lambda i, x: x @ x / 3.0 + i, a), [(2, 2)]),
+    "closed-over constants": (lambda a: jnp.arange(9.0).reshape(3, 3) @ a + jnp.ones(3), [(3,)]),
+    "scan over rows": (lambda a: jax.lax.scan(lambda c, x: (c + x, c * x), 0.0, a, reverse=True),
+                       [(4,)]),
     "dynamic slice": (lambda a, b: jax.lax.dynamic_slice(
         a, (jnp.clip(jnp.round(b[0] * 2).astype(jnp.int32), 0, 6),), (2,)), [(8,), (1,)]),
 }

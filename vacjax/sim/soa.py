@@ -495,9 +495,13 @@ def _platform_index(platforms, **_):
 
 
 def as_array(x) -> np.ndarray | Memory | Keys:
+    """An operand as the evaluator holds it: object arrays, memory and keys as they are, a
+    lone lane vector as a 0-d array of it, anything else as a constant."""
     if isinstance(x, (Memory, Keys)) or (isinstance(x, np.ndarray) and x.dtype == object):
         return x
-    return constant_array(x)
+    if is_constant(x):
+        return constant_array(x)
+    return from_rows([x], ())
 
 
 def eval_jaxpr(jaxpr: jcore.Jaxpr, consts: list, args: list) -> list:
@@ -512,8 +516,8 @@ def eval_jaxpr(jaxpr: jcore.Jaxpr, consts: list, args: list) -> list:
             x.check(str(v))
         return x
 
-    for v, x in zip(jaxpr.constvars, consts):
-        env[v] = as_array(x)
+    for v, x in zip(jaxpr.constvars, consts):  # a closed jaxpr's constants: concrete arrays
+        env[v] = x if isinstance(x, np.ndarray) and x.dtype == object else constant_array(x)
     for v, x in zip(jaxpr.invars, args):
         env[v] = as_array(x)
     for eqn in jaxpr.eqns:
@@ -833,7 +837,7 @@ def _scan(ins, *, jaxpr, num_consts, num_carry, length, reverse, **_):
     ys = []
     order = range(length - 1, -1, -1) if reverse else range(length)
     for i in order:
-        out = eval_jaxpr(inner, consts0, consts + carry + [x[i] for x in xs])
+        out = eval_jaxpr(inner, consts0, consts + carry + [x[i, ...] for x in xs])
         carry, y = out[:num_carry], out[num_carry:]
         ys.append(y)
     if reverse:
