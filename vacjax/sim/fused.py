@@ -262,10 +262,9 @@ def _build(setup, block, num_warps, interpret, metric_names, params_batched, hoi
             lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)), params)
         i1 = jax.tree.map(one, inst)
         init1 = lambda p, i: rollout.init_carry(setup, plant, p, i)  # noqa: E731
-        carry1 = jax.eval_shape(init1, p1, i1)
+        init_j, carry1 = jax.make_jaxpr(init1, return_shape=True)(p1, i1)
         body = jax.make_jaxpr(lambda p, i, c: rollout.advance(setup, plant, p, i, c)[0])(
             p1, i1, carry1)
-        init_j = jax.make_jaxpr(init1)(p1, i1)
         in_avals = [v.aval for v in body.jaxpr.invars]
         n_in = len(jax.tree.leaves((p1, i1)))
         n_shared = 0 if params_batched else len(jax.tree.leaves(p1))

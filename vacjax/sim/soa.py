@@ -227,11 +227,25 @@ def _one_indexed_dim(operand_shape, index_map, collapsed, window_shape):
     return d if tuple(window_shape) == rest else None
 
 
+def _clamp_index(i, top: int):
+    """An index element as int32 in [0, top]."""
+    return _bind(lax.clamp_p, [np.int32(0), _convert(i, np.int32), np.int32(top)], {})
+
+
 def _clamped(i, size: int):
+    """(``i`` clamped into [0, size), whether it was inside)."""
     i = _convert(i, np.int32)
     inside = _bind(lax.and_p, [_bind(lax.ge_p, [i, np.int32(0)], {}),
                                _bind(lax.lt_p, [i, np.int32(size)], {})], {})
-    return _bind(lax.clamp_p, [np.int32(0), i, np.int32(size - 1)], {}), inside
+    return _clamp_index(i, size - 1), inside
+
+
+def _row_block(start, stride: int, count: int) -> list:
+    """Flat rows ``start·stride + r``, r < count, of an in-memory array (``start`` a row index,
+    constant or per lane)."""
+    base = np.int32(start * stride) if isinstance(start, int) else _bind(
+        lax.mul_p, [start, np.int32(stride)], {})
+    return [_bind(lax.add_p, [base, np.int32(r)], {}) for r in range(count)]
 
 
 def _gather(operand, indices, **params) -> np.ndarray:
@@ -273,12 +287,11 @@ def _gather_rows(operand, indices, d: int, window, mode) -> np.ndarray:
         if d != 0:
             raise Unsupported("gather along an inner dimension of an in-memory array")
         operand.check("gather")
-        stride = math.prod(window)
         for k in np.ndindex(indices.shape[:-1]):
             i, inside = _clamped(indices[k + (0,)], shape[0])
-            base = _bind(lax.mul_p, [i, np.int32(stride)], {})
-            for w_flat, w in enumerate(np.ndindex(window)):
-                v = operand.read(_bind(lax.add_p, [base, np.int32(w_flat)], {}))
+            rows_at = _row_block(i, math.prod(window), math.prod(window))
+            for row, w in zip(rows_at, np.ndindex(window)):
+                v = operand.read(row)
                 out[k + w] = _masked(v, inside) if fill else v
         return out
     moved = np.moveaxis(operand, d, 0)
@@ -333,13 +346,11 @@ def _scatter(prim_name, operand, indices, updates, *, dimension_numbers, mode, *
     if isinstance(operand, Memory):
         if d != 0:
             raise Unsupported(f"{prim_name} along an inner dimension of an in-memory array")
-        stride = math.prod(window)
         for k in np.ndindex(batch):
             operand.check(prim_name)
             i, inside = _clamped(indices[k + (0,)], shape[0])
-            base = _bind(lax.mul_p, [i, np.int32(stride)], {})
-            for w_flat, w in enumerate(np.ndindex(window)):
-                row = _bind(lax.add_p, [base, np.int32(w_flat)], {})
+            rows_at = _row_block(i, math.prod(window), math.prod(window))
+            for row, w in zip(rows_at, np.ndindex(window)):
                 old = operand.read(row)
                 new = updates[k + w] if combine is None else _bind(combine, [old, updates[k + w]],
                                                                    {})
@@ -363,9 +374,8 @@ def _scatter(prim_name, operand, indices, updates, *, dimension_numbers, mode, *
 
 def _starts(starts, shape, sizes) -> list:
     """Dynamic-slice offsets clamped as XLA clamps them (the window inside the array)."""
-    return [int(np.clip(int(s), 0, d - n)) if is_constant(s) else _bind(
-        lax.clamp_p, [np.int32(0), _convert(s, np.int32), np.int32(d - n)], {})
-        for s, d, n in zip(starts, shape, sizes)]
+    return [int(np.clip(int(s), 0, d - n)) if is_constant(s) else _clamp_index(s, d - n)
+            for s, d, n in zip(starts, shape, sizes)]
 
 
 def _dynamic_slice(operand, *starts, slice_sizes):
@@ -393,11 +403,7 @@ def _window_rows(operand: Memory, starts, sizes):
     shape = operand.shape
     if tuple(sizes[1:]) != tuple(shape[1:]):
         raise Unsupported("a dynamic window of an in-memory array narrower than its rows")
-    (s0, *rest) = _starts(starts, shape, sizes)
-    stride = math.prod(shape[1:])
-    base = np.int32(s0 * stride) if isinstance(s0, int) else _bind(
-        lax.mul_p, [s0, np.int32(stride)], {})
-    return [_bind(lax.add_p, [base, np.int32(r)], {}) for r in range(math.prod(sizes))]
+    return _row_block(_starts(starts, shape, sizes)[0], math.prod(shape[1:]), math.prod(sizes))
 
 
 def _memory_window(operand: Memory, starts, sizes):
@@ -784,8 +790,7 @@ def _cond(index, operands: list, branches) -> list:
     if lanes_of(index) is None:
         return _uniform_switch(index, operands, branches)
     outs = [eval_jaxpr(*_closed(b), operands) for b in branches]
-    index = _bind(lax.clamp_p, [np.int32(0), _convert(index, np.int32),
-                                np.int32(len(branches) - 1)], {})
+    index = _clamp_index(index, len(branches) - 1)
     if len(branches) == 2:
         index = _bind(lax.ne_p, [index, np.int32(0)], {})
     result = []
@@ -819,8 +824,7 @@ def _uniform_switch(index, operands: list, branches) -> list:
 
         return fn
 
-    index = _bind(lax.clamp_p, [np.int32(0), _convert(index, np.int32),
-                                np.int32(len(branches) - 1)], {})
+    index = _clamp_index(index, len(branches) - 1)
     flat = lax.switch(index, [run(b) for b in branches], *[jnp.asarray(e) for e in elems])
     it = iter(flat)
     return [from_rows([next(it) for _ in range(math.prod(a.shape))], tuple(a.shape))
