@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import jax
@@ -211,11 +212,31 @@ def _triton_calls(setup, params, inst) -> int:
     fails where a primitive of the kernel has no Triton rule)."""
     from jax import export
 
-    exported = export.export(
-        fused.fused_run(setup), platforms=["cuda"],
-        disabled_checks=[export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")],
-    )(params, inst)
+    with _h100_target():
+        exported = export.export(
+            fused.fused_run(setup), platforms=["cuda"],
+            disabled_checks=[export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")],
+        )(params, inst)
     return exported.mlir_module().count("xla.gpu.triton")
+
+
+@contextlib.contextmanager
+def _h100_target():
+    """Lower for an H100 on a host without a GPU. jax <= 0.10 lowers without asking for a
+    target; later versions ask the device, or an abstract mesh, which would also move the
+    evaluator's constant folding off this host, so the lookup itself answers H100 here."""
+    try:
+        from jax._src.pallas.triton import gpu_info, pallas_call_registration
+    except ImportError:
+        yield
+        return
+    lookup = pallas_call_registration.gpu_info_lib.get_gpu_info
+    h100 = gpu_info.get_gpu_info_from_version(gpu_info.GpuVersion.H100)
+    pallas_call_registration.gpu_info_lib.get_gpu_info = lambda: h100
+    try:
+        yield
+    finally:
+        pallas_call_registration.gpu_info_lib.get_gpu_info = lookup
 
 
 @pytest.mark.parametrize("model", ["gen3_planar3", "gen3"])

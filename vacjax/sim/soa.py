@@ -615,6 +615,8 @@ def apply(eqn, ins: list) -> list:
     if name == "split":
         edges = np.cumsum(p["sizes"])[:-1]
         return list(np.split(ins[0], edges, axis=p["axis"]))
+    if name == "unstack":
+        return _unstack(ins[0], p["axis"])
     if name == "pad":
         return [_pad(ins[0], ins[1][()], p["padding_config"])]
     if name == "iota":
@@ -644,8 +646,8 @@ def apply(eqn, ins: list) -> list:
 
 HANDLED = frozenset({
     "scatter-add", "scatter_add", "scatter", "slice", "squeeze", "reshape", "expand_dims",
-    "broadcast_in_dim", "transpose", "rev", "concatenate", "stack", "split", "pad", "iota",
-    "reduce_sum", "reduce_max", "reduce_min", "reduce_or", "reduce_and", "reduce_prod",
+    "broadcast_in_dim", "transpose", "rev", "concatenate", "stack", "split", "unstack", "pad",
+    "iota", "reduce_sum", "reduce_max", "reduce_min", "reduce_or", "reduce_and", "reduce_prod",
     "argmax", "argmin", "cumsum", "cummax", "cummin", "cumprod", "dot_general", "gather",
     "dynamic_slice", "dynamic_update_slice", "platform_index", "cond", "scan",
     "threefry2x32", "random_wrap", "random_unwrap", "random_split", "random_fold_in",
@@ -738,6 +740,11 @@ def _per_key(keys: Keys, name: str, fn: Callable, extra=(), out_key: bool = True
     return Keys(out, impl) if out_key else out
 
 
+def _unstack(x: np.ndarray, axis: int) -> list:
+    """``lax.unstack`` (jax >= 0.11 splits arrays and PRNG keys into their rows with it)."""
+    return [np.array(np.squeeze(part, axis), object) for part in np.split(x, x.shape[axis], axis)]
+
+
 def _keys_apply(eqn, ins: list) -> list:
     name, p = eqn.primitive.name, eqn.params
     if name == "random_wrap":
@@ -761,6 +768,8 @@ def _keys_apply(eqn, ins: list) -> list:
     trail = len(keys.impl.key_shape)
     kshape = tuple(keys.impl.key_shape)
     base = keys.base
+    if name == "unstack":
+        return [Keys(part, keys.impl) for part in _unstack(base, p["axis"])]
     if name == "slice":
         strides = p["strides"] or (1,) * len(p["start_indices"])
         out = base[tuple(slice(s, l, st) for s, l, st in zip(p["start_indices"],
@@ -831,7 +840,17 @@ def _uniform_switch(index, operands: list, branches) -> list:
             for a in out_avals]
 
 
-def _scan(ins, *, jaxpr, num_consts, num_carry, length, reverse, **_):
+def _scan_counts(params) -> tuple[int, int]:
+    """(constants, carries) of a scan equation: jax <= 0.10 names the counts, later ones
+    give flat trees of (consts, carry, xs)."""
+    if "num_consts" in params:
+        return params["num_consts"], params["num_carry"]
+    consts, carry, _ = params["ft_in"].unpack()
+    return len(list(consts)), len(list(carry))
+
+
+def _scan(ins, *, jaxpr, length, reverse, **params):
+    num_consts, num_carry = _scan_counts(params)
     if length > MAX_UNROLLED_SCAN:
         raise Unsupported(f"scan of length {length} inside the step (at most "
                           f"{MAX_UNROLLED_SCAN} are unrolled)")
