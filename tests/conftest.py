@@ -4,6 +4,7 @@ CPU, so tests reuse a handful of runs instead of compiling their own."""
 from __future__ import annotations
 
 import os
+import pathlib
 
 import jax
 import numpy as np
@@ -60,6 +61,29 @@ def pytest_xdist_auto_num_workers(config):
     except (AttributeError, OSError, ValueError):
         memory = None
     return auto_workers(host_cores(), memory)
+
+
+def _pinned_compiler() -> bool:
+    """Whether this jaxlib is the one ``constraints.txt`` pins: the compiler that wrote the
+    golden references and under which two programs' bits (compiled and eager, a traced option
+    and its static program) were measured equal. Those bits are the compiler's, not the model's
+    (jaxlib 0.11 rounds some float32 operations of the same programs one ulp differently), so
+    under another jaxlib those tests hold the results to float32 rounding instead."""
+    import jaxlib
+
+    pins = pathlib.Path(__file__).parent.parent / "constraints.txt"
+    if not pins.exists():
+        return False
+    wanted = {line.split("==")[0].strip(): line.split("==")[1].strip()
+              for line in pins.read_text().splitlines() if "==" in line and line[0] != "#"}
+    return wanted.get("jaxlib") == jaxlib.__version__
+
+
+PINNED_COMPILER = _pinned_compiler()
+# Agreement of two programs' float32 results under a jaxlib other than the pinned one, relative
+# to a signal's largest magnitude: the golden references' tolerance for the 7-DoF arm, whose
+# fusion follows its carry's layout (chattering accelerations carry their rounding furthest).
+OTHER_COMPILER_ATOL_OF_MAX = 1e-3
 
 
 def assert_close_to_rounding(a, b, name, *, rtol: float, atol_of_max: float) -> None:

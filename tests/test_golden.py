@@ -12,6 +12,7 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent / "golden"))
 import make_golden  # noqa: E402
+from conftest import OTHER_COMPILER_ATOL_OF_MAX, PINNED_COMPILER  # noqa: E402
 
 REFERENCE = pathlib.Path(__file__).parent / "golden" / "scenarios.npz"
 # Record fields renamed to the state's spelling since the reference was written.
@@ -33,14 +34,20 @@ def _scenarios():
 # The 7-DoF programs are large enough that XLA:CPU's fusion choices (and with them where a
 # multiply-add is contracted) follow the layout of the scan carry, not only the arithmetic: a
 # move of code that keeps every operation can still change their float32 rounding. Planar models
-# are held bit for bit; the 7-DoF arm to its rounding, relative to each signal's scale.
+# are held bit for bit; the 7-DoF arm to its rounding, relative to each signal's scale. Under a
+# jaxlib other than the pinned one (whose bits these are) every model is held to its rounding.
 # vel_p95_abs: now interpolated in 0.9 %-wide bins (it was the upper edge of 7.5 % bins);
 # gain_conservatism: now the minimum over every task row, the rotational one included (it was
 # over the translational rows only; planar2, all translational, is unchanged).
 REDEFINED = ("metric/vel_p95_abs", "metric/gain_conservatism")
 
 ROUNDING_MODELS = ("gen3",)
-ROUNDING_RTOL = 1e-3  # of max |signal|; measured ≤ 1.3e-4 (chattering accelerations)
+ROUNDING_RTOL = OTHER_COMPILER_ATOL_OF_MAX  # of max |signal|; measured ≤ 1.3e-4 (chattering accelerations)
+# Under another jaxlib a task acceleration (xdd, measured or commanded) may switch at other steps:
+# where |σ| is at its rounding level, sign(σ) flips with the last bit and the step's acceleration
+# moves by the switching gain's share (seen with jaxlib 0.11: 3 of 300 samples of gen3's rotational
+# x-double-dot, 5 of 150 of Fig. 14's filtered measurement); positions and velocities keep rounding.
+SWITCHING_MOVED = 0.05  # fraction of an acceleration's samples
 ROUNDING_FLOOR = 1e-6  # absolute, in the signal's SI unit: σ = ẋ − ẋ_s and other small differences of
 # large terms carry the rounding of their terms (seen: 6e-8 m/s on σ of 2e-5 m/s)
 
@@ -61,11 +68,19 @@ def test_scenario_matches_reference_bit_for_bit(name, reference):
     # Metrics added since the reference was written have no stored value; the redefined ones
     # are left out of the bit-for-bit check (everything else must not move).
     expected = {k: v for k, v in expected.items() if k not in REDEFINED}
-    exact = _model(name) not in ROUNDING_MODELS
+    exact = PINNED_COMPILER and _model(name) not in ROUNDING_MODELS
     for key, value in expected.items():
         if exact:
             np.testing.assert_array_equal(got[key], value, err_msg=f"{name}: {key}")
         else:
             scale = float(np.nanmax(np.abs(value))) if np.any(np.isfinite(value)) else 0.0
-            np.testing.assert_allclose(got[key], value, rtol=0, atol=ROUNDING_RTOL * scale + ROUNDING_FLOOR,
-                                       err_msg=f"{name}: {key}")
+            atol = ROUNDING_RTOL * scale + ROUNDING_FLOOR
+            if PINNED_COMPILER or "xdd" not in key:
+                np.testing.assert_allclose(got[key], value, rtol=0, atol=atol,
+                                           err_msg=f"{name}: {key}")
+                continue
+            np.testing.assert_array_equal(np.isnan(got[key]), np.isnan(value), err_msg=key)
+            moved = np.abs(np.asarray(got[key]) - value) > atol
+            assert np.mean(moved) <= SWITCHING_MOVED, (
+                f"{name}: {key}: {int(moved.sum())} of {moved.size} samples beyond rounding")
+

@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import assert_close_to_rounding
+from conftest import OTHER_COMPILER_ATOL_OF_MAX, PINNED_COMPILER, assert_close_to_rounding
 from vacjax.control import options
 from vacjax.setup import assemble, config
 from vacjax.sim import rollout
@@ -36,7 +36,8 @@ def _run(setup, params, inst):
 # human-leading reference is zero): rows with a traced mode differ by float32 rounding, carried
 # over the horizon (seen ≤ 3.8e-6 of a trajectory's largest value in 250 steps for planar2,
 # 1.3e-5 for Fig. 8c without AFC); gen3_planar3's leading rows (Figs. 5, 7, 8b: gain, bound,
-# switching, AFC and its filter traced) keep the static program's bits.
+# switching, AFC and its filter traced) keep the static program's bits. Those figures are the
+# pinned jaxlib's (jaxlib 0.11 gives Fig. 7's chattering x-double-dot 1.1e-4 of its largest value).
 OPTIONS_RTOL = 1e-4
 OPTIONS_ATOL_OF_MAX = 5e-5
 
@@ -63,11 +64,12 @@ def test_traced_options_equal_each_rows_static_program(names, traced, bits):
             assert set(got) == set(want)
             for key in want:
                 a, b = got[key][rows], want[key]
-                if bits or a.dtype == bool:
+                if a.dtype == bool or bits and PINNED_COMPILER:
                     np.testing.assert_array_equal(a, b, err_msg=f"{name} {key}")
                 else:
                     assert_close_to_rounding(a, b, f"{name} {key}", rtol=OPTIONS_RTOL,
-                                             atol_of_max=OPTIONS_ATOL_OF_MAX)
+                                             atol_of_max=OPTIONS_ATOL_OF_MAX if PINNED_COMPILER
+                                             else OTHER_COMPILER_ATOL_OF_MAX)
 
 
 def test_static_options_trace_one_branch():

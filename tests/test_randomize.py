@@ -4,6 +4,7 @@ import jax
 import numpy as np
 import pytest
 
+from conftest import PINNED_COMPILER
 from vacjax.setup import config, randomize
 from vacjax.sim import programs
 
@@ -36,7 +37,8 @@ def _assert_same(a, b, rtol=0.0):
 def test_compiled_batch_draw_equals_per_key_draws(scenario, dist):
     cfg = config.load(scenario)
     keys = randomize.cell_keys(7, 3, np.arange(5))
-    _assert_same(randomize.draw_batch(cfg, dist, keys), _eager(cfg, dist, keys))
+    _assert_same(randomize.draw_batch(cfg, dist, keys), _eager(cfg, dist, keys),
+                 rtol=0.0 if PINNED_COMPILER else ROUNDING)
 
 
 @pytest.mark.parametrize("scenario", ["paper-fig1e", "paper-fig9"])

@@ -126,14 +126,15 @@ def physics_fn(model: str, steps: int, devices: int = 0):
 
     batched = jax.vmap(one)
     if devices > 0:
-        from jax.sharding import PartitionSpec as P
+        # Rows placed over the devices and partitioned by GSPMD (the rows are independent):
+        # jaxlib 0.11's XLA:CPU crashes compiling mjx.step under shard_map on several devices.
+        from jax.sharding import NamedSharding, PartitionSpec
 
         from vacjax.studies import sharding
 
         mesh = sharding.instance_mesh(jax.local_devices()[:devices])
-        rows = P(sharding.AXIS)
-        batched = jax.shard_map(batched, mesh=mesh, in_specs=(rows, rows), out_specs=rows,
-                                check_vma=False)
+        rows = NamedSharding(mesh, PartitionSpec(sharding.AXIS))
+        return jax.jit(batched, in_shardings=(rows, rows), out_shardings=rows), p
     return jax.jit(batched), p
 
 
