@@ -225,18 +225,19 @@ def _h100_target():
     """Lower for an H100 on a host without a GPU. jax <= 0.10 lowers without asking for a
     target; later versions ask the device, or an abstract mesh, which would also move the
     evaluator's constant folding off this host, so the lookup itself answers H100 here."""
-    try:
-        from jax._src.pallas.triton import gpu_info, pallas_call_registration
-    except ImportError:
+    from jax._src.pallas.triton import pallas_call_registration
+
+    info = getattr(pallas_call_registration, "gpu_info_lib", None)
+    if info is None:
         yield
         return
-    lookup = pallas_call_registration.gpu_info_lib.get_gpu_info
-    h100 = gpu_info.get_gpu_info_from_version(gpu_info.GpuVersion.H100)
-    pallas_call_registration.gpu_info_lib.get_gpu_info = lambda: h100
+    lookup = info.get_gpu_info
+    h100 = info.get_gpu_info_from_version(info.GpuVersion.H100)
+    info.get_gpu_info = lambda: h100
     try:
         yield
     finally:
-        pallas_call_registration.gpu_info_lib.get_gpu_info = lookup
+        info.get_gpu_info = lookup
 
 
 @pytest.mark.parametrize("model", ["gen3_planar3", "gen3"])
