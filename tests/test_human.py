@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import PINNED_COMPILER
 from vacjax.setup import assemble, randomize
 from vacjax.setup import config as config_lib
 from vacjax.setup.errors import ConfigError
@@ -23,7 +24,8 @@ POLE_RTOL = 0.05  # 5 %: the sampled loop (1 kHz vs ≤ 7 Hz) shifts poles by ~�
 ENERGY_RTOL = 0.01  # of the initial energy: O(Δt) integration and the one-sample F/T inertia
 PENETRATION_TOL = 2e-5  # m: the damper's D_env ṗ at the end (ṗ ≲ 1e-4 m/s) and float32
 FORCE_RTOL = 0.01  # steady contact force vs the pressing force (residual motion, rounding)
-VMAP_RTOL = 1e-4  # vmapped vs single float32 programs fuse differently (seen: 4e-5 on ∫ f·ẋ)
+# vmapped vs single float32 programs fuse differently (seen: 4e-5 on ∫ f·ẋ; 1.2e-4 under jaxlib 0.12)
+VMAP_RTOL = 1e-4 if PINNED_COMPILER else 1e-3
 
 # The linear single-axis case: exact model, K = 0 (no switching), D = f_n / ẋ_min constant while
 # |ẋ| < ẋ_min and |f ẋ| < f_n ẋ_max, i.e. a perfectly tracked admittance M_d, D.
