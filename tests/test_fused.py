@@ -22,6 +22,8 @@ ATOL_F32 = 1e-6
 CHATTER = ("chatter_hf", "chatter_tv")
 RTOL_CHATTER = 0.1
 LANES = 5
+ROUNDING = 4 * float(np.finfo(np.float32).eps)  # one operation-by-operation float32 evaluation
+ERF_INV_RTOL = 1e-5  # Giles' single-precision erf⁻¹ against float64 (measured 5.6e-6)
 
 
 def _random(shape, seed, dtype=jnp.float32):
@@ -88,7 +90,28 @@ def test_prng_keys_give_jax_random_s_bits():
     raw = jax.vmap(lambda i: jax.random.key_data(jax.random.fold_in(jax.random.key(3), i)))(
         jnp.arange(LANES))
     message = jnp.arange(LANES, dtype=jnp.uint32) * 7
-    _agree(jax.vmap(draw)(raw, message), soa.vmap(draw)(raw, message), rtol=0.0, atol=0.0)
+    (bits, normal, data), (bits_, normal_, data_) = (jax.vmap(draw)(raw, message),
+                                                     soa.vmap(draw)(raw, message))
+    _agree((bits, data), (bits_, data_), rtol=0.0, atol=0.0)
+    # the normals' erf⁻¹ is evaluated operation by operation here, fused in a kernel
+    _agree(normal, normal_, rtol=ROUNDING, atol=0.0)
+
+
+def test_the_evaluator_s_float32_erf_inv():
+    """The float32 erf⁻¹ the kernel computes (Giles' polynomial in plain multiply-adds): within
+    its accuracy of scipy's float64 erfinv over (−1, 1), infinite at ±1, and XLA's own bits up to
+    jax 0.11 (jax 0.12 brought another polynomial)."""
+    from scipy.special import erfinv
+
+    x = jnp.concatenate([jnp.linspace(-1.0, 1.0, 20001, dtype=jnp.float32),
+                         jnp.array([-0.99999994, 0.99999994, 1e-30, -1e-30], jnp.float32)])
+    ours = np.asarray(jax.jit(soa._erf_inv32)(x))
+    ref = erfinv(np.asarray(x, np.float64))
+    finite = np.isfinite(ref)
+    np.testing.assert_array_equal(ours[~finite], ref[~finite])
+    np.testing.assert_allclose(ours[finite], ref[finite], rtol=ERF_INV_RTOL, atol=0.0)
+    if jax.__version_info__ < (0, 12):
+        np.testing.assert_array_equal(ours, jax.jit(jax.lax.erf_inv)(x))
 
 
 def test_an_in_memory_array_is_updated_in_place_and_its_old_value_is_refused():

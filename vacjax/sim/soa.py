@@ -136,7 +136,32 @@ def _bind(prim, vals: list, params: dict):
         vals = [v if lanes_of(v) == n else jnp.broadcast_to(jnp.asarray(v), (n,)) for v in vals]
     else:
         vals = [jnp.asarray(v) for v in vals]
+    if prim is lax.erf_inv_p and vals[0].dtype == jnp.float32:
+        return _erf_inv32(vals[0])
     return prim.bind(*vals, **params)
+
+
+# Giles (2010), "Approximating the erfinv function", single precision: w < 5 and w ≥ 5 branches,
+# highest degree first, as XLA's float32 erf_inv evaluates them.
+_ERF_INV32 = (
+    (2.81022636e-08, 3.43273939e-07, -3.5233877e-06, -4.39150654e-06, 0.00021858087,
+     -0.00125372503, -0.00417768164, 0.246640727, 1.50140941),
+    (-0.000200214257, 0.000100950558, 0.00134934322, -0.00367342844, 0.00573950773,
+     -0.0076224613, 0.00943887047, 1.00167406, 2.83297682),
+)
+
+
+def _erf_inv32(x: jax.Array) -> jax.Array:
+    """float32 erf⁻¹ (the sensor noise's normal draws) with plain multiply-adds: from jax 0.12
+    the Pallas Triton rule for erf_inv evaluates its polynomial with ``fmuladd``, which Triton
+    lowering lacks. Up to jax 0.11 that rule computed this same sequence."""
+    w = -jnp.log1p(x * -x)
+    small = w < 5.0
+    w = jnp.where(small, w - 2.5, jnp.sqrt(w) - 3.0)
+    p = jnp.where(small, _ERF_INV32[0][0], _ERF_INV32[1][0])
+    for lo, hi in zip(_ERF_INV32[0][1:], _ERF_INV32[1][1:]):
+        p = jnp.where(small, lo, hi) + p * w
+    return jnp.where(jnp.abs(x) == 1.0, jnp.inf * x, p * x)
 
 
 def _elementwise(prim, args: list, params: dict, out_aval) -> np.ndarray:
