@@ -42,7 +42,8 @@ def _scenarios():
 REDEFINED = ("metric/vel_p95_abs", "metric/gain_conservatism")
 
 ROUNDING_MODELS = ("gen3",)
-ROUNDING_RTOL = OTHER_COMPILER_ATOL_OF_MAX  # of max |signal|; measured ≤ 1.3e-4 (chattering accelerations)
+# of max |signal|; measured ≤ 1.3e-4 (chattering accelerations)
+ROUNDING_RTOL = OTHER_COMPILER_ATOL_OF_MAX
 # Under another jaxlib the switching can move: where |σ| is at its rounding level, sign(σ) flips
 # with the last bit, and the switched signals (task accelerations, measured or commanded, the
 # control u and the torque) move by the switching gain's share from that step on (seen with

@@ -142,7 +142,7 @@ def _bind(prim, vals: list, params: dict):
 
 
 # Giles (2010), "Approximating the erfinv function", single precision: w < 5 and w ≥ 5 branches,
-# highest degree first, as XLA's float32 erf_inv evaluates them.
+# highest degree first, as XLA's float32 erf_inv evaluated them up to jax 0.11.
 _ERF_INV32 = (
     (2.81022636e-08, 3.43273939e-07, -3.5233877e-06, -4.39150654e-06, 0.00021858087,
      -0.00125372503, -0.00417768164, 0.246640727, 1.50140941),
