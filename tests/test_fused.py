@@ -71,6 +71,8 @@ CASES = {
                        [(4,)]),
     "dynamic slice": (lambda a, b: jax.lax.dynamic_slice(
         a, (jnp.clip(jnp.round(b[0] * 2).astype(jnp.int32), 0, 6),), (2,)), [(8,), (1,)]),
+    # jax >= 0.11 has an `empty` primitive (MJX's make_data allocates with it); every entry set
+    "filled empty": (lambda a: jnp.empty((3, 2)).at[:, 0].set(a).at[:, 1].set(-a), [(3,)]),
 }
 
 

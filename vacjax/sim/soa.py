@@ -646,6 +646,8 @@ def apply(eqn, ins: list) -> list:
         return [_pad(ins[0], ins[1][()], p["padding_config"])]
     if name == "iota":
         return [_iota(**p)]
+    if name == "empty":  # uninitialised (jax >= 0.11): any contents will do, zeros are XLA's
+        return [constant_array(np.zeros(p["shape"], p["dtype"]))]
     if name in ("reduce_sum", "reduce_max", "reduce_min", "reduce_or", "reduce_and",
                 "reduce_prod"):
         op = {"reduce_sum": "add", "reduce_max": "max", "reduce_min": "min",
@@ -672,9 +674,9 @@ def apply(eqn, ins: list) -> list:
 HANDLED = frozenset({
     "scatter-add", "scatter_add", "scatter", "slice", "squeeze", "reshape", "expand_dims",
     "broadcast_in_dim", "transpose", "rev", "concatenate", "stack", "split", "unstack", "pad",
-    "iota", "reduce_sum", "reduce_max", "reduce_min", "reduce_or", "reduce_and", "reduce_prod",
-    "argmax", "argmin", "cumsum", "cummax", "cummin", "cumprod", "dot_general", "gather",
-    "dynamic_slice", "dynamic_update_slice", "platform_index", "cond", "scan",
+    "iota", "empty", "reduce_sum", "reduce_max", "reduce_min", "reduce_or", "reduce_and",
+    "reduce_prod", "argmax", "argmin", "cumsum", "cummax", "cummin", "cumprod", "dot_general",
+    "gather", "dynamic_slice", "dynamic_update_slice", "platform_index", "cond", "scan",
     "threefry2x32", "random_wrap", "random_unwrap", "random_split", "random_fold_in",
     "random_bits", "iota_2x32_shape", "tile",
 }) | ELEMENTWISE | IDENTITY | frozenset(CALLS)
