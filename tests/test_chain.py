@@ -124,6 +124,10 @@ def test_chain_and_plant_with_fusion_emitters_on(tmp_path):
     import subprocess
     import sys
 
+    from vacjax import xla_flags
+
+    if xla_flags.statuses.get("xla_cpu_use_fusion_emitters") == "unsupported":
+        pytest.skip("this jaxlib's XLA:CPU has no fusion-emitter flag (jaxlib >= 0.11)")
     root = pathlib.Path(__file__).resolve().parents[1]
     env = dict(os.environ, XLA_FLAGS="--xla_cpu_use_fusion_emitters=true",
                PYTHONPATH=os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]))

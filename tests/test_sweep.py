@@ -11,11 +11,13 @@ import pathlib
 import numpy as np
 import pytest
 
+from conftest import PINNED_COMPILER
 from vacjax.sim import metrics as met
 from vacjax.studies import sweep
 
-# float32 rounding of two programs XLA fuses differently, grown over a sliding-mode loop
-ROUNDING_RTOL = 1e-3
+# float32 rounding of two programs XLA fuses differently, grown over a sliding-mode loop (seen
+# under another jaxlib than the pinned one: 3.5e-3 on a pos_rmse of 1e-5 m with jaxlib 0.11)
+ROUNDING_RTOL = 1e-3 if PINNED_COMPILER else 1e-2
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SMALL = ROOT / "sweeps" / "small.toml"
