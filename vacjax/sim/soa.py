@@ -314,8 +314,8 @@ def _gather_rows(operand, indices, d: int, window, mode) -> np.ndarray:
         operand.check("gather")
         for k in np.ndindex(indices.shape[:-1]):
             i, inside = _clamped(indices[k + (0,)], shape[0])
-            rows_at = _row_block(i, math.prod(window), math.prod(window))
-            for row, w in zip(rows_at, np.ndindex(window)):
+            size = math.prod(window)
+            for row, w in zip(_row_block(i, size, size), np.ndindex(window)):
                 v = operand.read(row)
                 out[k + w] = _masked(v, inside) if fill else v
         return out
@@ -338,6 +338,8 @@ def operand_dtype(flat: list):
 
 
 def _convert(x, dtype):
+    if getattr(x, "dtype", None) == np.dtype(dtype):  # already that type: no op to emit
+        return x
     return _bind(lax.convert_element_type_p, [x], {"new_dtype": np.dtype(dtype),
                                                   "weak_type": False, "sharding": None})
 
@@ -374,8 +376,8 @@ def _scatter(prim_name, operand, indices, updates, *, dimension_numbers, mode, *
         for k in np.ndindex(batch):
             operand.check(prim_name)
             i, inside = _clamped(indices[k + (0,)], shape[0])
-            rows_at = _row_block(i, math.prod(window), math.prod(window))
-            for row, w in zip(rows_at, np.ndindex(window)):
+            size = math.prod(window)
+            for row, w in zip(_row_block(i, size, size), np.ndindex(window)):
                 old = operand.read(row)
                 new = updates[k + w] if combine is None else _bind(combine, [old, updates[k + w]],
                                                                    {})
