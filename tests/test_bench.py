@@ -14,8 +14,8 @@ import pytest
 
 import vacjax  # noqa: F401  (quiet mjx import)
 from vacjax import cli
-from vacjax.studies import bench
-from vacjax.studies import reference as ref
+from vacjax.bench import command as bench
+from vacjax.bench import reference as ref
 
 REQUIRED_KEYS = (
     "batch", "physics_steps_per_s", "closed_loop_steps_per_s", "reference_steps_per_s",

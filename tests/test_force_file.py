@@ -11,6 +11,7 @@ import pytest
 
 import vacjax
 from vacjax.setup import randomize
+from vacjax.setup import profiles
 from vacjax.sim import forces
 
 STEP = {"value": -8.0, "t0": 0.02, "rise": 0.03}
@@ -29,7 +30,7 @@ def _write_csv(path, times, fx, extra=""):
 
 def _builtin_samples(times):
     with jax.enable_x64(True):
-        p = forces.make_profile("step", 2, axis=0, **STEP)
+        p = profiles.make_profile("step", 2, axis=0, **STEP)
         return [float(forces.evaluate(p, t)[0]) for t in times]
 
 
@@ -54,7 +55,7 @@ def test_csv_reproduces_builtin_trajectory(csv_file):
 def test_csv_is_resampled_to_the_step(tmp_path):
     """A coarse (10 ms) recording is interpolated linearly to every 1 ms step."""
     f = _write_csv(tmp_path / "coarse.csv", [0.0, 0.01, 0.02], [0.0, -2.0, -2.0])
-    p = forces.file_profile(f, ("x", "z"), 1e-3, 0.05)
+    p = profiles.file_profile(f, ("x", "z"), 1e-3, 0.05)
     got = np.array([forces.evaluate(p, k * 1e-3)[0] for k in range(0, 50)])
     want = np.interp(np.arange(50) * 1e-3, [0.0, 0.01, 0.02], [0.0, -2.0, -2.0])
     np.testing.assert_allclose(got, want, atol=1e-6)
@@ -63,7 +64,7 @@ def test_csv_is_resampled_to_the_step(tmp_path):
 def test_warp_and_scale_act_as_on_builtin_profiles(csv_file):
     """[random] force = "perturb" on a file profile: each instance's push is scaled by 1 + ε,
     |ε| ≤ amplitude jitter, and its edge moves by at most the time jitter (the warp of
-    forces.perturb_profile, applied to the samples)."""
+    profiles.perturb_profile, applied to the samples)."""
     tj, aj = 0.01, 0.2
     dist = {"force": "perturb", "force_time_jitter": tj, "force_amplitude_jitter": aj}
     cfg = vacjax.load_config(None, overrides={**BASE, "force.profile": "file", "force.file": csv_file})
@@ -155,13 +156,13 @@ def test_mcap_bag_equals_csv(tmp_path, csv_file):
     """A WrenchStamped bag of the same samples (epoch stamps) gives the CSV's table."""
     times = np.arange(0, 151) * 1e-3
     bag = _write_bag(tmp_path / "push.mcap", times, _builtin_samples(times))
-    a = forces.file_profile(csv_file, ("x", "z"), 1e-3, 0.15)
-    b = forces.file_profile(bag, ("x", "z"), 1e-3, 0.15, "/ft/wrench")
+    a = profiles.file_profile(csv_file, ("x", "z"), 1e-3, 0.15)
+    b = profiles.file_profile(bag, ("x", "z"), 1e-3, 0.15, "/ft/wrench")
     slope = abs(STEP["value"]) / STEP["rise"]  # N/s: a 1 ns stamp rounding moves f by slope·1e-9
     np.testing.assert_allclose(b.table, a.table, atol=slope * 1e-8)
     with pytest.raises(vacjax.ConfigError, match="force.topic = '/other'"):
-        forces.file_profile(bag, ("x", "z"), 1e-3, 0.15, "/other")
+        profiles.file_profile(bag, ("x", "z"), 1e-3, 0.15, "/other")
     bad = tmp_path / "broken.mcap"
     bad.write_bytes(b"\x89MCAP0\r\n garbage")
     with pytest.raises(vacjax.ConfigError, match="broken.mcap.*unreadable bag"):
-        forces.file_profile(str(bad), ("x", "z"), 1e-3, 0.15)
+        profiles.file_profile(str(bad), ("x", "z"), 1e-3, 0.15)

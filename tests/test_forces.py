@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vacjax.setup import profiles
 from vacjax.sim import forces as F
 
 DT = 1e-3
@@ -30,7 +31,7 @@ def _batch_dense(profiles, t_end=DUR, dt=DT):
 @pytest.fixture(scope="module")
 def random_batch():
     keys = jax.random.split(jax.random.key(123), 128)
-    gen = jax.jit(jax.vmap(lambda k: F.random_profile(k, 3, duration=DUR, axes=(0, 2))))
+    gen = jax.jit(jax.vmap(lambda k: profiles.random_profile(k, 3, duration=DUR, axes=(0, 2))))
     return gen(keys)
 
 
@@ -60,7 +61,7 @@ def random_batch():
     ],
 )
 def test_paper_push_values(t, expected):
-    p = F.make_profile("paper-push", 3, axis=1)
+    p = profiles.make_profile("paper-push", 3, axis=1)
     f = np.asarray(ev(p, t))
     assert f.shape == (3,)
     np.testing.assert_allclose(f[1], expected, atol=1e-5)
@@ -68,7 +69,7 @@ def test_paper_push_values(t, expected):
 
 
 def test_paper_push_continuity_and_axis():
-    p = F.make_profile("paper-push", 3, axis=1)
+    p = profiles.make_profile("paper-push", 3, axis=1)
     assert p.knot_t.shape == (F.N_KNOTS,) and p.knot_f.shape == (F.N_KNOTS, 3)
     assert np.all(np.diff(np.asarray(p.knot_t)) >= 0)
     ts, f = _dense(p)
@@ -81,7 +82,7 @@ def test_paper_push_continuity_and_axis():
 
 def test_paper_push_parameters_override():
     times = [0.0, 0.5, 3.0, 3.5, 5.0, 5.5, 7.0, 7.5]
-    p = F.make_profile("paper-push", 2, axis=0, nominal=-4.0, peak=-9.0, times=times)
+    p = profiles.make_profile("paper-push", 2, axis=0, nominal=-4.0, peak=-9.0, times=times)
     np.testing.assert_allclose(ev(p, 4.0)[0], -9.0, atol=1e-5)
     np.testing.assert_allclose(ev(p, 6.0)[0], -4.0, atol=1e-5)
     np.testing.assert_allclose(ev(p, 7.5)[0], 0.0, atol=1e-6)
@@ -91,31 +92,31 @@ def test_paper_push_parameters_override():
 
 
 def test_named_profiles_basic():
-    for name in F.PROFILES:
-        p = F.make_profile(name, 2, axis=1)
+    for name in profiles.PROFILES:
+        p = profiles.make_profile(name, 2, axis=1)
         assert p.knot_t.shape == (F.N_KNOTS,)
-        ts, f = _dense(p, t_end=F.PROFILE_DURATIONS[name], dt=1e-2)
+        ts, f = _dense(p, t_end=profiles.PROFILE_DURATIONS[name], dt=1e-2)
         assert np.all(np.isfinite(f)) and np.all(f[:, 0] == 0.0), name
-    assert set(F.PROFILE_DURATIONS) == set(F.PROFILES) == set(F.PROFILE_DEFAULTS)
+    assert set(profiles.PROFILE_DURATIONS) == set(profiles.PROFILES) == set(profiles.PROFILE_DEFAULTS)
 
 
 def test_step_ramp_pulse_sine_zero():
-    s = F.make_profile("step", 1, value=3.0, t0=1.0, rise=0.0)
+    s = profiles.make_profile("step", 1, value=3.0, t0=1.0, rise=0.0)
     assert float(ev(s, 0.999)[0]) == 0.0
     assert float(ev(s, 1.0)[0]) == pytest.approx(3.0)  # right-continuous ideal step
-    r = F.make_profile("ramp", 1, slope=2.0, t0=1.0, t1=3.0)
+    r = profiles.make_profile("ramp", 1, slope=2.0, t0=1.0, t1=3.0)
     assert float(ev(r, 2.0)[0]) == pytest.approx(2.0)
     assert float(ev(r, 10.0)[0]) == pytest.approx(4.0)
-    pu = F.make_profile("pulse", 1, value=-5.0, t0=1.0, t1=2.0)
+    pu = profiles.make_profile("pulse", 1, value=-5.0, t0=1.0, t1=2.0)
     assert [float(ev(pu, t)[0]) for t in (0.5, 1.5, 2.5)] == pytest.approx([0, -5, 0])
-    si = F.make_profile("sine", 1, amplitude=2.0, freq=0.5, offset=1.0)
+    si = profiles.make_profile("sine", 1, amplitude=2.0, freq=0.5, offset=1.0)
     assert float(ev(si, 0.5)[0]) == pytest.approx(3.0, abs=1e-5)
-    z = F.make_profile("zero", 4)
+    z = profiles.make_profile("zero", 4)
     assert np.all(np.asarray(ev(z, 1.234)) == 0.0)
 
 
 def test_following_grip_range():
-    p = F.make_profile("following-grip", 2)
+    p = profiles.make_profile("following-grip", 2)
     ts, f = _dense(p, t_end=10.0)
     g = -f[ts >= 1.0, 0]
     assert g.min() >= 2.0 - 1e-5 and g.max() <= 6.0 + 1e-5
@@ -128,26 +129,26 @@ def test_following_grip_range():
 
 def test_unknown_profile_name():
     with pytest.raises(ValueError, match="paper-pushh") as e:
-        F.make_profile("paper-pushh", 2)
-    for known in F.PROFILES:
+        profiles.make_profile("paper-pushh", 2)
+    for known in profiles.PROFILES:
         assert known in str(e.value)
 
 
 def test_bad_parameters():
     with pytest.raises(ValueError, match=r"'valu'.*3\.5.*value, t0, rise"):
-        F.make_profile("step", 1, valu=3.5)
+        profiles.make_profile("step", 1, valu=3.5)
     with pytest.raises(ValueError, match=r"'rise'=-1.*>= 0"):
-        F.make_profile("step", 1, rise=-1)
+        profiles.make_profile("step", 1, rise=-1)
     with pytest.raises(ValueError, match=r"'times'.*8 finite numbers"):
-        F.make_profile("paper-push", 1, times=[0.0, 1.0])
+        profiles.make_profile("paper-push", 1, times=[0.0, 1.0])
     with pytest.raises(ValueError, match=r"'times'.*non-decreasing"):
-        F.make_profile("paper-push", 1, times=[0, 1, 2, 3, 4, 5, 7, 6])
+        profiles.make_profile("paper-push", 1, times=[0, 1, 2, 3, 4, 5, 7, 6])
     with pytest.raises(ValueError, match="t1"):
-        F.make_profile("pulse", 1, t0=2.0, t1=1.0)
+        profiles.make_profile("pulse", 1, t0=2.0, t1=1.0)
     with pytest.raises(ValueError, match="axis=3"):
-        F.make_profile("zero", 3, axis=3)
+        profiles.make_profile("zero", 3, axis=3)
     with pytest.raises(ValueError, match="n_knots"):
-        F.random_profile(jax.random.key(0), 1, duration=1.0, n_knots=16, bandwidth_hz=3.0)
+        profiles.random_profile(jax.random.key(0), 1, duration=1.0, n_knots=16, bandwidth_hz=3.0)
 
 
 # -------------------------------------------------------------------------- jit / vmap / random
@@ -167,7 +168,7 @@ def test_evaluate_jit_vmap_matches_loop(random_batch):
 
 
 def test_random_reproducible_and_distinct():
-    gen = jax.jit(lambda k: F.random_profile(k, 2, duration=DUR))
+    gen = jax.jit(lambda k: profiles.random_profile(k, 2, duration=DUR))
     a = gen(jax.random.key(7))
     b = gen(jax.random.key(7))
     c = gen(jax.random.key(8))
@@ -208,7 +209,7 @@ def test_random_family_spectrum(random_batch):
 
 def test_random_sign_none_and_options():
     keys = jax.random.split(jax.random.key(3), 64)
-    p = jax.jit(jax.vmap(lambda k: F.random_profile(k, 1, duration=4.0, sign=None, n_knots=6,
+    p = jax.jit(jax.vmap(lambda k: profiles.random_profile(k, 1, duration=4.0, sign=None, n_knots=6,
                                             amplitude=(1.0, 3.0), max_slope=20.0)))(keys)
     kf = np.asarray(p.knot_f)[:, :, 0]
     signs = np.sign(kf[:, 2])
@@ -222,7 +223,7 @@ def test_random_sign_none_and_options():
 
 
 def test_gradients_finite():
-    p = F.make_profile("paper-push", 2)
+    p = profiles.make_profile("paper-push", 2)
 
     def loss(knot_f, t):
         return jnp.sum(F.evaluate(p._replace(knot_f=knot_f), t) ** 2)
@@ -235,7 +236,7 @@ def test_gradients_finite():
     g = gloss(p.knot_f, 3.5)
     assert float(g[3, 0]) != 0.0  # the -7 N knot moves the force at 3.5 s
     # grad w.r.t. time and knot times, including a zero-length (step) segment
-    s = F.make_profile("step", 1, rise=0.0, t0=1.0)
+    s = profiles.make_profile("step", 1, rise=0.0, t0=1.0)
     gt = jax.grad(lambda t: ev(s, t)[0])(1.0)
     gk = jax.grad(lambda kt: ev(s._replace(knot_t=kt), 1.0)[0])(s.knot_t)
     assert np.isfinite(gt) and np.all(np.isfinite(gk))
@@ -247,9 +248,9 @@ def test_gradients_finite():
 
 
 def test_perturb_profile():
-    base = F.make_profile("paper-push", 2)
+    base = profiles.make_profile("paper-push", 2)
     keys = jax.random.split(jax.random.key(0), 64)
-    pp = jax.jit(jax.vmap(lambda k: F.perturb_profile(k, base, time_jitter=0.1,
+    pp = jax.jit(jax.vmap(lambda k: profiles.perturb_profile(k, base, time_jitter=0.1,
                                                       amplitude_jitter=0.2)))(keys)
     kt, bt = np.asarray(pp.knot_t), np.asarray(base.knot_t)
     assert np.all(np.diff(kt, axis=1) >= 0)  # monotone
@@ -263,20 +264,20 @@ def test_perturb_profile():
     np.testing.assert_allclose(pp.knot_f[:, 1, 0], pp.knot_f[:, 2, 0], rtol=1e-6)
     assert np.all(np.asarray(pp.knot_f)[:, :, 1] == 0.0)
     # an ideal step keeps its shape, just moves
-    s = F.make_profile("step", 1, rise=0.0, t0=1.0)
-    ps = jax.jit(jax.vmap(lambda k: F.perturb_profile(k, s, time_jitter=0.05,
+    s = profiles.make_profile("step", 1, rise=0.0, t0=1.0)
+    ps = jax.jit(jax.vmap(lambda k: profiles.perturb_profile(k, s, time_jitter=0.05,
                                                       amplitude_jitter=0.0)))(keys)
     st = np.asarray(ps.knot_t)
     assert np.all(st[:, 0] == st[:, 1]) and np.abs(st[:, 0] - 1.0).max() <= 0.05 + 1e-6
     assert np.unique(st[:, 0]).size > 10
     # same key, same bits
-    a = jax.jit(lambda k: F.perturb_profile(k, base, time_jitter=0.1, amplitude_jitter=0.2))(keys[0])
+    a = jax.jit(lambda k: profiles.perturb_profile(k, base, time_jitter=0.1, amplitude_jitter=0.2))(keys[0])
     for x, y in zip(a, jax.tree.map(lambda x: x[0], pp)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_stack_profiles():
-    ps = [F.make_profile(n, 2) for n in ("paper-push", "step", "sine")]
+    ps = [profiles.make_profile(n, 2) for n in ("paper-push", "step", "sine")]
     st = F.stack_profiles(ps)
     assert st.knot_f.shape == (3, F.N_KNOTS, 2)
     out = jax.jit(jax.vmap(F.evaluate, in_axes=(0, None)))(st, 2.0)

@@ -1,5 +1,6 @@
-"""The batch-minor evaluator (vacjax.sim.soa) and the fused closed-loop kernel
-(vacjax.sim.fused, through Pallas's interpreter on the CPU) against vmap and the XLA rollout."""
+"""The batch-minor evaluator (vacjax.experimental.fused.soa) and the fused closed-loop kernel
+(vacjax.experimental.fused.kernel, through Pallas's interpreter on the CPU) against vmap and the XLA
+rollout. Experimental: the default run lowers one planar kernel; everything else is ``-m slow``."""
 
 from __future__ import annotations
 
@@ -11,8 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vacjax.sim import fused, rollout, soa
-from vacjax.studies import bench
+from vacjax.experimental.fused import kernel as fused, soa
+from vacjax.sim import rollout
+from vacjax.bench import command as bench
 
 # float32 arithmetic in another order than XLA's fusion: relative agreement of smooth metrics
 RTOL_F32 = 1e-3
@@ -76,6 +78,7 @@ CASES = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_the_batch_minor_evaluator_equals_vmap(case):
     fn, shapes = CASES[case]
@@ -83,6 +86,7 @@ def test_the_batch_minor_evaluator_equals_vmap(case):
     _agree(jax.vmap(fn)(*args), soa.vmap(fn)(*args))
 
 
+@pytest.mark.slow
 def test_prng_keys_give_jax_random_s_bits():
     def draw(raw, message):
         key = jax.random.wrap_key_data(raw)
@@ -99,6 +103,7 @@ def test_prng_keys_give_jax_random_s_bits():
     _agree(normal, normal_, rtol=ROUNDING, atol=0.0)
 
 
+@pytest.mark.slow
 def test_the_evaluator_s_float32_erf_inv():
     """The float32 erf⁻¹ the kernel computes (Giles' polynomial in plain multiply-adds): within
     its accuracy of scipy's float64 erfinv over (−1, 1), infinite at ±1, and XLA's own bits up to
@@ -116,6 +121,7 @@ def test_the_evaluator_s_float32_erf_inv():
         np.testing.assert_array_equal(ours, jax.jit(jax.lax.erf_inv)(x))
 
 
+@pytest.mark.slow
 def test_an_in_memory_array_is_updated_in_place_and_its_old_value_is_refused():
     cell = {"a": jnp.zeros((8, LANES))}
     lanes = jnp.arange(LANES)
@@ -135,12 +141,14 @@ def test_an_in_memory_array_is_updated_in_place_and_its_old_value_is_refused():
         soa.eval_jaxpr(closed.jaxpr, closed.consts, [mem, index])
 
 
+@pytest.mark.slow
 def test_an_unsupported_primitive_is_named():
     fn = lambda a: jax.lax.while_loop(lambda x: x[0] < 3.0, lambda x: x + 1.0, a)  # noqa: E731
     with pytest.raises(soa.Unsupported, match="while"):
         soa.vmap(fn)(_random((2,), 0))
 
 
+@pytest.mark.slow
 def test_the_step_counter_is_uniform_and_the_state_is_not():
     _, setup, params, inst = bench.build("gen3_planar3", 2, 4)
     plant = rollout.plant_for(setup)
@@ -174,6 +182,7 @@ def _metrics_agree(ref, out):
             np.testing.assert_array_equal(s, r, err_msg=k)
 
 
+@pytest.mark.slow
 def test_the_fused_kernel_equals_the_xla_rollout(planar_batch):
     """Batch 12 in blocks of 8: two programs, the second padded."""
     setup, params, inst, ref = planar_batch
@@ -182,6 +191,7 @@ def test_the_fused_kernel_equals_the_xla_rollout(planar_batch):
     assert np.asarray(out["diverged"]).sum() == 0
 
 
+@pytest.mark.slow
 def test_the_fused_kernel_takes_a_row_of_params_per_instance(planar_batch):
     setup, params, inst, _ = planar_batch
     gains = jnp.linspace(0.5, 2.0, 12)
@@ -207,6 +217,7 @@ def _scenario(name: str, lanes: int, steps: int, dist=None):
     return setup, assemble.params_from_config(cfg), inst
 
 
+@pytest.mark.slow
 def test_every_built_in_scenario_s_step_is_covered():
     from vacjax.setup import scenarios
 
@@ -220,6 +231,7 @@ def test_every_built_in_scenario_s_step_is_covered():
         assert soa.unsupported(body.jaxpr) == set(), name
 
 
+@pytest.mark.slow
 def test_the_fused_kernel_draws_the_sensor_noise_the_rollout_draws():
     """paper-fig9 with the experiment's randomisation: F/T and accelerometer noise of
     ~0.1 N and m/s² from typed PRNG keys (a wrong bit moves the metrics by tens of per cent)."""
@@ -265,12 +277,14 @@ def _h100_target():
         info.get_gpu_info = lookup
 
 
-@pytest.mark.parametrize("model", ["gen3_planar3", "gen3"])
+# the default run's smoke test: one kernel lowered for a GPU (the planar step); the rest is slow
+@pytest.mark.parametrize("model", ["gen3_planar3", pytest.param("gen3", marks=pytest.mark.slow)])
 def test_the_fused_kernel_lowers_to_one_triton_call_for_a_gpu(model):
     _, setup, params, inst = bench.build(model, 256, 20)
     assert _triton_calls(setup, params, inst) == 1
 
 
+@pytest.mark.slow
 def test_a_noisy_scenario_s_kernel_lowers_for_a_gpu():
     from vacjax.setup.scenarios import paper
 
@@ -303,6 +317,7 @@ def test_the_fused_kernel_runs_mjx_s_kinematics():
     _metrics_agree(ref, fused.fused_run(setup, block=8, interpret=True)(params, inst))
 
 
+@pytest.mark.slow
 def test_bad_kernel_arguments_are_named(planar_batch):
     setup = planar_batch[0]
     with pytest.raises(ValueError, match=r"block=100: expected a power of two"):
@@ -311,6 +326,7 @@ def test_bad_kernel_arguments_are_named(planar_batch):
         fused.fused_run(setup, metric_names=("vel_rms",))
 
 
+@pytest.mark.slow
 def test_the_fused_kernel_returns_the_metrics_asked_for(planar_batch):
     setup, params, inst, ref = planar_batch
     out = fused.fused_run(setup, block=8, interpret=True, metric_names=("vel_rmse",

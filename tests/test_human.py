@@ -17,7 +17,7 @@ import pytest
 from conftest import PINNED_COMPILER
 from vacjax.setup import assemble, randomize
 from vacjax.setup import config as config_lib
-from vacjax.setup.errors import ConfigError
+from vacjax.errors import ConfigError
 from vacjax.sim import human, interaction, metrics, rollout
 
 POLE_RTOL = 0.05  # 5 %: the sampled loop (1 kHz vs ≤ 7 Hz) shifts poles by ~ωΔt

@@ -15,11 +15,11 @@ import pytest
 
 import vacjax  # noqa: F401  (quiet mjx import)
 from vacjax.setup import assemble
-from vacjax.studies import bench
+from vacjax.bench import command as bench
 from vacjax.sim import forces
 from vacjax.setup import randomize
 from vacjax.sim import rollout
-from vacjax.studies import reference as ref
+from vacjax.bench import reference as ref
 
 # vacjax (MJX) and MuJoCo C run the same float64 algorithms (CRB, RNE, site Jacobians; the law is
 # the same arithmetic); only summation order differs. Measured agreement over 500 steps is

@@ -61,7 +61,7 @@ def test_sub_batches_share_the_unbatched_fields_and_keep_each_lanes_bits():
     """``lanes`` splits only the batched fields: 8 instances on 4 lanes, with one Params shared
     by all, equal the plain 4-instance program on each half bit for bit (the bench's closed loop
     and a sweep's fixed-width program run this way)."""
-    from vacjax.studies import bench
+    from vacjax.bench import command as bench
 
     _, setup, params, inst = bench.build("gen3_planar3", 8, 20)
     axes = rollout.all_batched(inst)

@@ -20,6 +20,7 @@ import pytest
 import vacjax  # noqa: F401  (quiet mjx import)
 from vacjax.setup import assemble
 from vacjax.setup import config
+from vacjax.setup import profiles
 from vacjax.sim import forces
 from vacjax.setup import randomize
 from vacjax.sim import rollout
@@ -263,15 +264,15 @@ def test_force_axes_key_and_random_family_in_3d():
 
 
 def test_paper_push_3d_profile():
-    p = forces.make_profile("paper-push-3d", 6)
-    one = forces.make_profile("paper-push", 6)
+    p = profiles.make_profile("paper-push-3d", 6)
+    one = profiles.make_profile("paper-push", 6)
     ts = jnp.asarray([0.25, 1.0, 3.5, 5.0, 7.0])
     ev = jax.jit(jax.vmap(forces.evaluate, in_axes=(None, 0)))
     f, f1 = np.asarray(ev(p, ts)), np.asarray(ev(one, ts))
     np.testing.assert_allclose(f[:, :3], np.array([1.0, 0.6, 0.4]) * f1[:, :1], rtol=1e-6)
     assert np.all(f[:, 3:] == 0.0) and np.max(np.abs(f[:, 0])) > 6.0
     with pytest.raises(ValueError, match="weights"):
-        forces.make_profile("paper-push-3d", 6, weights="x")
+        profiles.make_profile("paper-push-3d", 6, weights="x")
 
 
 def test_scenarios_rotational_gains_keep_discrete_loop_stable():
@@ -378,7 +379,7 @@ def test_6d_velocity_tracks_admittance(spatial_runs):
     xdot, t, f = traj["xdot"][0], traj["t"][0], traj["f_h"][0]
     # Independent admittance response to the applied wrench, at the loop's 1 kHz.
     dt = cfg["sim.dt"]
-    prof = forces.make_profile("paper-push-3d", 6, times=SHORT_TIMES)
+    prof = profiles.make_profile("paper-push-3d", 6, times=SHORT_TIMES)
     ts = np.arange(int(round(HORIZON / dt))) * dt
     f_dense = np.asarray(jax.vmap(lambda s: forces.evaluate(prof, s))(jnp.asarray(ts)))
     np.testing.assert_allclose(f, f_dense[::RECORD][: len(t)], atol=1e-5)

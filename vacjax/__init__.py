@@ -32,7 +32,6 @@ _API = {
     "batch_axes": ("vacjax.sim.rollout", "batch_axes"),
     "simulate_batch": ("vacjax.sim.rollout", "rollout"),
     "run": ("vacjax.sim.rollout", "run"),
-    "fused_run": ("vacjax.sim.fused", "fused_run"),
     "METRIC_NAMES": ("vacjax.sim.metrics", "METRIC_NAMES"),
     "init": ("vacjax.api", "init"),
     "step": ("vacjax.api", "step"),

@@ -13,7 +13,7 @@ COMMAND_MODULES = (
     "vacjax.studies.heatmap",
     "vacjax.studies.paper",
     "vacjax.studies.tune",
-    "vacjax.studies.bench",
+    "vacjax.bench",
     "vacjax.docs",
     "vacjax.studies.compare",
     "vacjax.export_ros2",

@@ -20,7 +20,7 @@ def tables() -> dict[str, tuple[str, Mapping[str, Field]]]:
     configuration."""
     from vacjax.setup import config as config_lib
     from vacjax.setup import randomize
-    from vacjax.sim import forces
+    from vacjax.setup import profiles
     from vacjax.studies import sweep, tune
 
     out: dict[str, tuple[str, Mapping[str, Field]]] = {
@@ -34,10 +34,10 @@ def tables() -> dict[str, tuple[str, Mapping[str, Field]]]:
                       tune.OBJECTIVE_FIELDS),
         "heldout": ("the [heldout] table of a tuning spec", tune.HELDOUT_FIELDS),
     }
-    for name, fields in forces.PROFILE_FIELDS.items():
+    for name, fields in profiles.PROFILE_FIELDS.items():
         if fields:
             out[f"force.params@{name}"] = (
-                f"force.params of profile {name!r}: {forces.PROFILES[name]}", fields)
+                f"force.params of profile {name!r}: {profiles.PROFILES[name]}", fields)
     return out
 
 

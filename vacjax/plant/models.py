@@ -16,7 +16,7 @@ import pathlib
 import mujoco
 import numpy as np
 
-from vacjax.setup.errors import ConfigError
+from vacjax.errors import ConfigError
 
 MODELS_DIR = pathlib.Path(__file__).resolve().parents[2] / "models"
 # Installed (non-editable) packages carry the MJCF inside the package.

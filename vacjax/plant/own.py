@@ -22,7 +22,7 @@ import mujoco
 import numpy as np
 
 from vacjax.plant.models import ModelSpec, compile_model, is_path  # noqa: F401 (re-exported)
-from vacjax.setup.errors import ConfigError
+from vacjax.errors import ConfigError
 
 TASKS = ("planar", "spatial")
 PARALLEL_TOL = 1e-6  # |a × b| of unit joint axes below which they count as parallel

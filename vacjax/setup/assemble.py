@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vacjax.setup import profiles
 from vacjax.sim import environment, forces, human
 from vacjax.setup.config import Config
 from vacjax.control import options
@@ -230,18 +231,18 @@ def profile_from_config(cfg: Config, key: jax.Array | None = None) -> forces.For
     n = facts(cfg).n
     name = cfg["force.profile"]
     if name == "file":
-        return forces.file_profile(
+        return profiles.file_profile(
             cfg["force.file"], facts(cfg).spec.axes, cfg["sim.dt"], cfg["sim.duration"],
             cfg["force.topic"],
         )
     if name == "human":  # the human's force is computed in the loop (sim/human.py); no curve
-        return forces.make_profile("zero", n)
+        return profiles.make_profile("zero", n)
     if name == "random":
         key = seed_key(cfg.seed) if key is None else key
         params = dict(cfg["force.params"])
         params.setdefault("axes", cfg["force.axes"] or (cfg["force.axis"],))
-        return forces.random_profile(key, n, duration=cfg["sim.duration"], **params)
-    return forces.make_profile(name, n, axis=cfg["force.axis"], **cfg["force.params"])
+        return profiles.random_profile(key, n, duration=cfg["sim.duration"], **params)
+    return profiles.make_profile(name, n, axis=cfg["force.axis"], **cfg["force.params"])
 
 
 def instance_from_config(cfg: Config, key: jax.Array | None = None, *,

@@ -515,7 +515,7 @@ def _resolve_model(merged: Mapping[str, Any]) -> tuple[ModelSpec, dict[str, Any]
 
 def _check_cross(v: dict[str, Any], spec: ModelSpec, facts: "_models.ModelFacts") -> None:
     """Checks that involve several keys or the model."""
-    from vacjax.sim import forces  # local: forces imports jax
+    from vacjax.setup import profiles  # local: profiles imports jax
 
     n_links = facts.n_links
     for key in ("plant.true_masses", "plant.model_masses"):
@@ -569,15 +569,15 @@ def _check_cross(v: dict[str, Any], spec: ModelSpec, facts: "_models.ModelFacts"
     if profile == "file":
         if not v["force.file"]:
             raise ConfigError("force.file = '': force.profile = 'file' needs a file of samples")
-        forces.file_profile(v["force.file"], spec.axes, v["sim.dt"], v["sim.duration"],
+        profiles.file_profile(v["force.file"], spec.axes, v["sim.dt"], v["sim.duration"],
                             v["force.topic"])
-    elif profile not in ("random", "human") and profile not in forces.PROFILES:
+    elif profile not in ("random", "human") and profile not in profiles.PROFILES:
         raise ConfigError(
             f"force.profile = {profile!r}: unknown profile; expected 'random', 'file', 'human' "
-            f"or one of {sorted(forces.PROFILES)}"
+            f"or one of {sorted(profiles.PROFILES)}"
         )
     if profile not in ("random", "file", "human"):  # the profile's own fields: a typo fails
-        forces.check_params(profile, v["force.params"], where="force.params")  # here, not later
+        profiles.check_params(profile, v["force.params"], where="force.params")  # here, not later
     _check_human_env(v, spec)
 
 

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vacjax.sim import forces
+from vacjax.setup import profiles
 from vacjax.sim import programs
 from vacjax.setup.assemble import (  # noqa: F401  (SEED_MAX, seed_key re-exported)
     SEED_MAX, facts, fidelity_from_config, instance_from_config, link_masses,
@@ -299,15 +299,15 @@ def _draw(ctx: DrawContext, d: Mapping[str, Any], key: jax.Array, base: Nominal,
     if ctx.random_profile is not None:  # the config's own random profile is drawn per key
         profile = jax.tree.map(
             lambda a: jnp.asarray(a, dtype),
-            forces.random_profile(key, n_axes, duration=ctx.duration, **dict(ctx.random_profile)),
+            profiles.random_profile(key, n_axes, duration=ctx.duration, **dict(ctx.random_profile)),
         )
     if d["force"] == "perturb":
-        profile = forces.perturb_profile(
+        profile = profiles.perturb_profile(
             k_force, profile, time_jitter=d["force_time_jitter"],
             amplitude_jitter=d["force_amplitude_jitter"],
         )
     elif d["force"] == "random":
-        profile = forces.random_profile(
+        profile = profiles.random_profile(
             k_force, n_axes, duration=ctx.duration, axes=ctx.axes,
             amplitude=d["force_amplitude"], max_slope=d["force_max_slope"],
             bandwidth_hz=d["force_bandwidth_hz"],

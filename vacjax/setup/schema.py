@@ -16,7 +16,7 @@ import difflib
 import math
 from typing import Any, Iterable, Mapping
 
-from vacjax.setup.errors import ConfigError  # noqa: F401  (re-exported)
+from vacjax.errors import ConfigError  # noqa: F401  (re-exported)
 
 KINDS = ("int", "float", "bool", "str", "floats", "ints", "strs", "range", "axis", "table")
 

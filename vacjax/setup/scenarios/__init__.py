@@ -7,7 +7,7 @@ from __future__ import annotations
 from types import MappingProxyType
 from typing import Any
 
-from vacjax.setup.errors import ConfigError
+from vacjax.errors import ConfigError
 from vacjax.setup.scenarios import base, human, paper, spatial
 from vacjax.setup.scenarios.base import DEFAULT_SCENARIO
 

@@ -1,7 +1,7 @@
 """Cost of the sensor/actuator/friction models: steps per second of the default (idealised)
 closed loop against the experiment-like set, in one process, compile excluded.
 
-    python -m vacjax.studies.fidelity_bench --batch 1024 --steps 1000 --repeats 3
+    python -m vacjax.bench.fidelity --batch 1024 --steps 1000 --repeats 3
 
 The study is the benchmark's (``vacjax bench`` (b): paper-fig8-leading with LPF2 → PSMF AFC,
 randomised instances). Prints one JSON line per variant."""
@@ -20,7 +20,7 @@ import numpy as np
 def _program(extra: dict, batch: int, steps: int):
     from vacjax.setup import assemble, config, randomize
     from vacjax.sim import rollout
-    from vacjax.studies.bench import DIST, LAW_OVERRIDES, SCENARIO
+    from vacjax.bench.command import DIST, LAW_OVERRIDES, SCENARIO
 
     cfg = config.load(SCENARIO, overrides={**LAW_OVERRIDES, **extra})
     setup = dataclasses.replace(assemble.setup_from_config(cfg, record_every=0), n_steps=steps)

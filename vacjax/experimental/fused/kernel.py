@@ -4,7 +4,7 @@ XLA compiles a step of the batch into a few hundred kernels, and every kernel's 
 results go through the GPU's memory (``vacjax bench --roofline``: 15 kB per planar
 instance-step against a state of under 1 kB). Here the step of *one* instance — the same
 :func:`vacjax.sim.rollout.advance` that every rollout scans — is traced to a jaxpr and evaluated
-batch-minor (:mod:`vacjax.sim.soa`) inside one Pallas (Triton) kernel: each program holds the
+batch-minor (:mod:`vacjax.experimental.fused.soa`) inside one Pallas (Triton) kernel: each program holds the
 state of ``block`` instances in registers, one lane per instance, and loops over the horizon;
 only the inputs (read each step, from cache) and the histogram's one bin per step touch memory.
 The metrics are then finished in XLA from the final carry, as :func:`vacjax.sim.rollout.run`
@@ -30,7 +30,7 @@ from jax.extend import core as jcore
 from vacjax.sim import metrics as met
 from vacjax.sim import programs
 from vacjax.sim import rollout
-from vacjax.sim import soa
+from vacjax.experimental.fused import soa
 from vacjax.types import Setup
 
 MEMORY_ELEMENTS = 64  # a carry leaf of more elements stays in device memory (the histogram)

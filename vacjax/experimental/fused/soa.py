@@ -4,7 +4,7 @@ Every per-instance array of shape ``s`` becomes a numpy object array of shape ``
 elements are jax values of shape ``(lanes,)`` — one value per instance — or ``()`` where the
 value is the same for every instance (a constant, the step counter). Every primitive then acts
 element by element on the lanes: a 3×3 product is nine sums of three lane-wise products. That
-is the shape a GPU kernel wants (:mod:`vacjax.sim.fused` runs it inside one Pallas kernel, a
+is the shape a GPU kernel wants (:mod:`vacjax.experimental.fused.kernel` runs it inside one Pallas kernel, a
 whole horizon per block with the state on chip), and it is a plain jax program, so it also runs
 and is tested on the CPU.
 

@@ -11,13 +11,13 @@ batch × steps / run time, measured after a warm-up call and ``block_until_ready
   sweep runs it: on a CPU each device's rows in sub-batches of the sweep's fixed width
   (:func:`closed_loop_lanes`), elsewhere one vmap;
 * (c) the same law in NumPy over MuJoCo C, one instance at a time, one process per core
-  (:func:`vacjax.studies.reference.run_reference_parallel`); its rate does not depend on the batch, so it
+  (:func:`vacjax.bench.reference.run_reference_parallel`); its rate does not depend on the batch, so it
   is measured on ``--ref-instances`` instances;
 * (d) ``mujoco.batch`` (C thread pool) for plant and believed model + the law vectorised in NumPy
-  (:class:`vacjax.studies.reference.BatchPeer`);
+  (:class:`vacjax.bench.reference.BatchPeer`);
 * (e) ``mujoco.batch`` physics alone, one ``step(nstep=steps)`` call (the native floor);
 * (f) the same closed loop as (b) in one Pallas kernel per block of instances, the horizon on
-  chip (:mod:`vacjax.sim.fused`; on a GPU only), with its metrics' largest median relative
+  chip (:mod:`vacjax.experimental.fused.kernel`; on a GPU only), with its metrics' largest median relative
   difference from (b)'s.
 
 Compile time (first call − steady call for (b); ``lower().compile()`` for (a)) and peak RSS are
@@ -205,7 +205,7 @@ def prepare_closed_loop(setup, params, inst):
 
 def prepare_fused(setup, params, inst):
     """Compiled (f): ``(run, compile_s, metrics)``."""
-    from vacjax.sim import fused
+    from vacjax.experimental.fused import kernel as fused
 
     return _first_and_warm(fused.fused_run(setup), params, inst)
 
@@ -253,7 +253,7 @@ def bench_one(model: str, batch: int, steps: int, skip: set[str], *, repeat: int
     """Measure every selected implementation at one batch size; returns the JSON row.
     ``progress``: say on stderr what is being measured (compiles of the 7-DoF arm take long)."""
     from vacjax import provenance
-    from vacjax.studies import reference as ref
+    from vacjax.bench import reference as ref
 
     say = lambda text: _progress(progress, f"batch {batch}: {text}")  # noqa: E731
     cfg, setup, params, inst = build(model, batch, steps)
@@ -281,7 +281,7 @@ def bench_one(model: str, batch: int, steps: int, skip: set[str], *, repeat: int
         compile_progress.log(f"compiled closed loop for {what} in {row['compile_s']:.1f} s")
         row["diverged_frac"] = float(np.mean(np.asarray(metrics["diverged"])))
     if "f" not in skip:
-        from vacjax.sim import fused
+        from vacjax.experimental.fused import kernel as fused
 
         if fused.available():
             compile_progress.log(f"compiling (f) the fused kernel for {what} …")
@@ -706,7 +706,7 @@ def register(sub) -> None:
 
 def main(args) -> int:
     from vacjax import provenance
-    from vacjax.studies import reference as ref
+    from vacjax.bench import reference as ref
 
     provenance.quiet_mujoco_warnings()
     if args.steps < 2:
