@@ -111,7 +111,7 @@ def _apply_here(monkeypatch, flags: str) -> dict[str, str]:
 
 
 def test_user_setting_is_recognised_in_every_spelling(monkeypatch):
-    monkeypatch.setattr(xla_flags, "flag_known", lambda flag=None: True)
+    monkeypatch.setattr(xla_flags, "flag_known", lambda flag=None, version=None: True)
     monkeypatch.setattr(xla_flags, "jaxlib_version", lambda: (0, 12, 1))
     for flag, value in xla_flags.DEFAULTS:
         for flags in (f"--{flag}", f"--{flag}=true", f"-x --{flag}=0", f"--{flag}= -y"):
@@ -125,21 +125,21 @@ def test_user_setting_is_recognised_in_every_spelling(monkeypatch):
 
 
 def test_unknown_flag_is_never_added(monkeypatch):
-    monkeypatch.setattr(xla_flags, "flag_known", lambda flag=None: flag == xla_flags.FLAG)
+    monkeypatch.setattr(xla_flags, "flag_known", lambda flag=None, version=None: flag == xla_flags.FLAG)
     monkeypatch.setattr(xla_flags, "jaxlib_version", lambda: (0, 12, 1))
     found = _apply_here(monkeypatch, "--xla_dump_to=/nowhere")
     assert found == {xla_flags.FLAG: "applied", xla_flags.YNN_FLAG: "unsupported",
                      xla_flags.BACKEND_FLAG: "unsupported"}
     assert os.environ["XLA_FLAGS"] == f"--xla_dump_to=/nowhere {xla_flags.SETTING}"
-    monkeypatch.setattr(xla_flags, "flag_known", lambda flag=None: False)
+    monkeypatch.setattr(xla_flags, "flag_known", lambda flag=None, version=None: False)
     assert set(_apply_here(monkeypatch, "--xla_dump_to=/nowhere").values()) == {"unsupported"}
     assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/nowhere"
 
 
 @pytest.mark.parametrize("version, status", [((0, 10, 2), "not-needed"), ((0, 11, 2), "not-needed"),
-                                             ((0, 12, 0), "applied"), ((1, 0), "applied")])
+                                             ((0, 12, 0), "applied"), ((1, 0), "untested")])
 def test_small_loop_kernels_are_turned_off_from_jaxlib_0_12(monkeypatch, version, status):
-    monkeypatch.setattr(xla_flags, "flag_known", lambda flag=None: True)
+    monkeypatch.setattr(xla_flags, "flag_known", lambda flag=None, version=None: True)
     monkeypatch.setattr(xla_flags, "jaxlib_version", lambda: version)
     assert _apply_here(monkeypatch, "")[xla_flags.BACKEND_FLAG] == status
     setting = f"--{xla_flags.BACKEND_FLAG}={xla_flags.SMALL_LOOPS}"
@@ -149,6 +149,25 @@ def test_small_loop_kernels_are_turned_off_from_jaxlib_0_12(monkeypatch, version
                 f"--{xla_flags.BACKEND_FLAG}=xla_cpu_disable_loop_unrolling=true"):
         assert _apply_here(monkeypatch, own)[xla_flags.BACKEND_FLAG] == "user"
         assert os.environ["XLA_FLAGS"].count(xla_flags.BACKEND_FLAG) == 1
+
+
+@pytest.mark.parametrize("flag, version, known", [
+    (xla_flags.FLAG, (0, 7, 0), True), (xla_flags.FLAG, (0, 11, 0), True),
+    (xla_flags.FLAG, (0, 11, 1), False), (xla_flags.FLAG, (0, 12, 1), False),
+    (xla_flags.YNN_FLAG, (0, 8, 0), False), (xla_flags.YNN_FLAG, (0, 8, 1), True),
+    (xla_flags.YNN_FLAG, (0, 12, 1), True), (xla_flags.BACKEND_FLAG, (0, 12, 1), True),
+    (xla_flags.BACKEND_FLAG, (0, 13, 0), False), (xla_flags.FLAG, (), False),
+])
+def test_a_flag_is_known_by_the_jaxlib_version(flag, version, known):
+    # the release table read off the published wheels; a newer series than the newest checked
+    # is not trusted with any flag (XLA aborts on one it does not know)
+    assert xla_flags.flag_known(flag, version) is known
+
+
+def test_a_jaxlib_newer_than_the_checked_ones_gets_no_setting(monkeypatch):
+    monkeypatch.setattr(xla_flags, "jaxlib_version", lambda: (0, 13, 0))
+    assert set(_apply_here(monkeypatch, "--xla_dump_to=/nowhere").values()) == {"untested"}
+    assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/nowhere"
 
 
 def test_jaxlib_version_is_read_as_integers(monkeypatch):

@@ -19,11 +19,13 @@ must run before that; ``import vacjax`` calls it.
 
 Safety rules, for each setting on its own:
 
-* XLA aborts the process on a flag it does not know, so a flag is added only where every
-  installed XLA library that parses ``XLA_FLAGS`` (jaxlib's, and those of installed PJRT plugins
-  such as ``jax_plugins/xla_cuda12``) registers it — checked by looking for the flag's name, as
-  the NUL-terminated string the flag table holds, in their shared objects. A jaxlib that drops
-  a flag is left untouched (nothing is added and nothing aborts).
+* XLA aborts the process on a flag it does not know, so a flag is added only under a jaxlib
+  whose XLA registers it: :data:`KNOWN` lists, per flag, the jaxlib releases that do, read off
+  the flag tables of the published jaxlib wheels (0.7.0 to 0.12.1; a PJRT plugin such as
+  ``jax_plugins/xla_cuda12`` is released with the jaxlib of its version). Under a jaxlib newer
+  than :data:`NEWEST_CHECKED`'s series nothing is added (status ``untested``): a release that
+  dropped a flag would abort. The version is read from the package metadata, without importing
+  jaxlib or reading its libraries.
 * A setting of the user's own (any value, or a bare ``--flag``) is never touched, and other
   flags are kept: the settings are appended.
 * If a backend already started before :func:`apply` ran, the settings cannot take effect in
@@ -39,11 +41,7 @@ fingerprint records ``XLA_FLAGS``) is not resumed under these.
 
 from __future__ import annotations
 
-import functools
-import importlib.util
-import mmap
 import os
-import pathlib
 import re
 import sys
 import warnings
@@ -65,47 +63,34 @@ def _user_sets(flag: str, flags: str) -> bool:
 
 
 # What :func:`apply` found for each flag of :data:`DEFAULTS`, for provenance: 'applied', 'user'
-# (the user's XLA_FLAGS sets it), 'unsupported' (an installed XLA does not know the flag),
-# 'not-needed' (a jaxlib older than :data:`SINCE` names), 'too-late' (a backend had started).
+# (the user's XLA_FLAGS sets it), 'unsupported' (this jaxlib's XLA does not know the flag),
+# 'untested' (a jaxlib newer than :data:`NEWEST_CHECKED`'s series), 'not-needed' (a jaxlib
+# older than :data:`SINCE` names), 'too-late' (a backend had started).
 # ``status`` is the fusion emitters' entry.
 statuses: dict[str, str] = {}
 status: str | None = None
 _warned = False
 
 
-def _shared_objects(package: str) -> list[list[pathlib.Path]]:
-    """Shared objects of ``package`` (found without importing it), one group per library that
-    parses XLA_FLAGS: jaxlib is one group; every ``jax_plugins`` plugin another."""
-    spec = importlib.util.find_spec(package)
-    if spec is None:
-        return []
-    roots = [pathlib.Path(p) for p in (spec.submodule_search_locations or [])]
-    if package == "jaxlib":
-        return [[so for r in roots for so in sorted(r.glob("*.so"))]]
-    return [sorted(d.rglob("*.so")) for r in roots for d in sorted(r.iterdir()) if d.is_dir()]
+# jaxlib releases whose XLA registers each flag, [first, end) (end None: through the newest
+# checked), read off the NUL-terminated names in the published wheels' flag tables: the fusion
+# emitters' flag is gone from 0.11.1, YNNPACK's came in 0.8.1.
+KNOWN: dict[str, tuple[tuple[int, ...], tuple[int, ...] | None]] = {
+    FLAG: ((0, 7), (0, 11, 1)),
+    YNN_FLAG: ((0, 8, 1), None),
+    BACKEND_FLAG: ((0, 7), None),
+}
+NEWEST_CHECKED = (0, 12, 1)
 
 
-def _contains(path: pathlib.Path, needle: bytes) -> bool:
-    try:
-        with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
-            return m.find(needle) >= 0
-    except (OSError, ValueError):  # unreadable or empty
+def flag_known(flag: str = FLAG, version: tuple[int, ...] | None = None) -> bool:
+    """True where the installed jaxlib (or ``version``) registers ``--flag`` (:data:`KNOWN`);
+    False for a jaxlib newer than :data:`NEWEST_CHECKED`'s series, whose flags are not known."""
+    version = jaxlib_version() if version is None else version
+    if not version or version[:2] > NEWEST_CHECKED[:2]:
         return False
-
-
-@functools.lru_cache(maxsize=None)
-def flag_known(flag: str = FLAG) -> bool:
-    """True where jaxlib and every installed ``jax_plugins`` plugin that ships XLA register
-    ``--flag`` (a plugin without shared objects is not checked)."""
-    needle = flag.encode() + b"\0"
-    groups = _shared_objects("jaxlib")
-    try:
-        groups += [g for g in _shared_objects("jax_plugins") if g]
-    except (ImportError, ValueError, OSError):
-        pass
-    if not groups or not groups[0]:
-        return False
-    return all(any(_contains(so, needle) for so in group) for group in groups)
+    first, end = KNOWN[flag]
+    return first <= version and (end is None or version < end)
 
 
 def jaxlib_version() -> tuple[int, ...]:
@@ -139,7 +124,9 @@ def apply() -> dict[str, str]:
             found[flag] = "user"
         elif version < SINCE.get(flag, ()):
             found[flag] = "not-needed"
-        elif not flag_known(flag):
+        elif version[:2] > NEWEST_CHECKED[:2]:
+            found[flag] = "untested"
+        elif not flag_known(flag, version):
             found[flag] = "unsupported"
         elif backend_started():
             found[flag] = "too-late"

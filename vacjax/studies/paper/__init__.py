@@ -9,27 +9,21 @@ ablation and REPORT.md), ``command`` (the ``vacjax paper`` command).
 
 from __future__ import annotations
 
-from vacjax import lazy
+import lazy_loader as _lazy_loader
 
 # Names resolve on first use, so the processes that draw the gallery (which import ``gallery``
 # and ``result`` only) start without JAX.
-_API = {
-    "readings": (".readings", None),
-    "SUMMARY_METRICS": (".readings", "SUMMARY_METRICS"),
-    "write_report": (".readings", "write_report"),
-    **{name: (".claims", name) for name in (
-        "BOOTSTRAP", "OVERSHOOT", "POS_TRACKS", "TRACKS", "Claim", "Test", "bootstrap_ci",
-        "build_claims")},
-    "main": (".command", "main"),
-    "register": (".command", "register"),
-    **{name: (".gallery", name) for name in ("FIG17", "FIG_TITLES", "PANEL_LETTERS",
-                                            "plot_fig17")},
-    "Result": (".result", "Result"),
-    **{name: (".run", name) for name in ("QUICK_DPI", "QUICK_DURATION", "QUICK_INSTANCES",
-                                        "draw_instances", "load_configs", "run_all")},
-}
-
-__all__ = sorted(_API)
-
-
-__getattr__, __dir__ = lazy.namespace(__name__, globals(), _API)
+__getattr__, __dir__, __all__ = _lazy_loader.attach(
+    __name__,
+    submodules=["claims", "command", "gallery", "readings", "result", "run"],
+    submod_attrs={
+        "readings": ["SUMMARY_METRICS", "write_report"],
+        "claims": ["BOOTSTRAP", "OVERSHOOT", "POS_TRACKS", "TRACKS", "Claim", "Test",
+                   "bootstrap_ci", "build_claims"],
+        "command": ["main", "register"],
+        "gallery": ["FIG17", "FIG_TITLES", "PANEL_LETTERS", "plot_fig17"],
+        "result": ["Result"],
+        "run": ["QUICK_DPI", "QUICK_DURATION", "QUICK_INSTANCES", "draw_instances",
+                "load_configs", "run_all"],
+    },
+)
