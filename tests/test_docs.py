@@ -225,3 +225,28 @@ def test_readme_quickstart_runs():
                           cwd=ROOT)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "(5, 3)" in proc.stdout  # traj["xdot"]: 50 steps recorded every 10th, 3 task rows
+
+
+def _readme_commands() -> list[str]:
+    """The README's set-up commands: its indented shell lines that create the venv."""
+    text = (ROOT / "README.md").read_text().split("## Set up", 1)[1].split("\n## ", 1)[0]
+    return [ln.strip() for ln in text.splitlines() if ln.startswith("    python3 -m venv")]
+
+
+def test_readme_test_command_is_the_one_ci_runs():
+    run_cmd, test_cmd = _readme_commands()
+    ci = (ROOT / ".ci" / "run").read_text().splitlines()
+    assert test_cmd in [ln.strip() for ln in ci], "the README's test command is not in .ci/run"
+    assert test_cmd.endswith("python -m pytest -q -n auto")
+
+
+def test_readme_main_job_is_the_default_scenario():
+    from vacjax import cli
+    from vacjax.setup.scenarios import DEFAULT_SCENARIO
+
+    run_cmd, _ = _readme_commands()
+    argv = run_cmd.split(" && vacjax ", 1)[1].split()
+    args = cli.build_parser().parse_args(argv)
+    assert args.command == "simulate" and args.out == "out/simulate"
+    assert args.scenario in (None, DEFAULT_SCENARIO)
+    assert f"`{DEFAULT_SCENARIO}`" in (ROOT / "README.md").read_text().split("## Set up")[1]
