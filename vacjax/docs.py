@@ -83,6 +83,12 @@ def describe_key(name: str) -> str:
                   f"  expects:  {_kind_text(f)}"]
         if f.kind == "axis":
             lines.append(f"  rotational rows: {key}_rot")
+        if f.label:
+            lines.append(f"  label:    {f.label}"
+                         + (f" [{f.reading[0]}]" if f.reading else ""))
+        if f.train is not None:
+            lines.append(f"  tunable:  [{f.train.lo:g}, {f.train.hi:g}] {f.units} "
+                         f"(vacjax tune; in effect with {f.train.uses})")
     return "\n".join(lines)
 
 

@@ -22,16 +22,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vacjax import choices
+
 TRACED = "traced"
 
 CHOICES: dict[str, tuple] = {
-    "mode": ("leading", "following"),
-    "surface": ("conventional", "velocity", "proposed"),
-    "gain": ("constant", "reachability"),
-    "bound": ("measured", "paper", "corrected"),
-    "switching": ("sign", "saturation", "variable"),
+    "mode": choices.values(choices.Mode),
+    "surface": choices.values(choices.Surface),
+    "gain": choices.values(choices.Gain),
+    "bound": choices.values(choices.Bound),
+    "switching": choices.values(choices.Switching),
     "afc": (False, True),
-    "filter": ("none", "lowpass", "psmf", "lowpass_psmf"),
+    "filter": choices.values(choices.Filter),
 }
 NAMES = tuple(CHOICES)
 CONFIG_KEYS = {"mode": "sim.mode", "surface": "controller.surface", "gain": "controller.gain",

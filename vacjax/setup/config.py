@@ -19,24 +19,25 @@ import pathlib
 import tomllib
 from typing import Any, Mapping
 
+from vacjax import choices
 from vacjax.plant import models as _models
 from vacjax.plant.models import MODEL_SPECS, ModelSpec
 from vacjax.setup.scenarios import scenario_overrides
 from vacjax.setup import schema
-from vacjax.setup.schema import ConfigError, Field
+from vacjax.setup.schema import ConfigError, Field, Train
 
-SURFACES = ("conventional", "velocity", "proposed")
-GAINS = ("constant", "reachability")
-BOUNDS = ("measured", "paper", "corrected")
-SWITCHINGS = ("sign", "saturation", "variable")
-FILTERS = ("none", "lowpass", "psmf", "lowpass_psmf")
-MODES = ("leading", "following")
-KINEMATICS = ("auto", "mjx", "chain")
-LAWS = ("smc", "admittance-ct", "super-twisting")
-INNER_LOOPS = ("computed-torque", "ideal")
-ADMITTANCE_LAWS = ("variable", "fixed")
-ACCELEROMETERS = ("delayed", "exact")
-BOUND_COUPLINGS = ("axis", "rows")
+SURFACES = choices.values(choices.Surface)
+GAINS = choices.values(choices.Gain)
+BOUNDS = choices.values(choices.Bound)
+SWITCHINGS = choices.values(choices.Switching)
+FILTERS = choices.values(choices.Filter)
+MODES = choices.values(choices.Mode)
+KINEMATICS = choices.values(choices.Kinematics)
+LAWS = choices.values(choices.Law)
+INNER_LOOPS = choices.values(choices.InnerLoop)
+ADMITTANCE_LAWS = choices.values(choices.AdmittanceLaw)
+ACCELEROMETERS = choices.values(choices.Accelerometer)
+BOUND_COUPLINGS = choices.values(choices.BoundCoupling)
 
 
 
@@ -60,89 +61,242 @@ SCHEMA: dict[str, Key] = {
         choices=tuple(MODEL_SPECS),
     ),
     "sim.mode": Key("str", "leading", "human-leading or human-following", choices=MODES),
-    "sim.dt": Key("float", 1e-3, "time step, s (controller runs every step)", gt=0.0, max=0.1),
-    "sim.duration": Key("float", 8.0, "simulated time, s", gt=0.0),
-    "sim.record_every": Key("int", 1, "trajectory decimation (steps per recorded sample)", min=1),
-    "sim.q0": Key("floats", (), "initial joint angles, rad (empty: the model's default)"),
+    "sim.dt": Key(
+        "float", 1e-3, "time step, s (controller runs every step)", gt=0.0, max=0.1,
+        units="s", label="time step", reading=("ms", 1000.0),
+    ),
+    "sim.duration": Key("float", 8.0, "simulated time, s", gt=0.0, units="s", label="duration"),
+    "sim.record_every": Key(
+        "int", 1, "trajectory decimation (steps per recorded sample)", min=1,
+        units="steps",
+    ),
+    "sim.q0": Key(
+        "floats", (), "initial joint angles, rad (empty: the model's default)",
+        units="rad",
+    ),
     # --- plant
-    "plant.true_masses": Key("floats", (), "true link masses, kg (empty: nominal)"),
-    "plant.model_masses": Key("floats", (), "controller's believed link masses, kg (empty: = true)"),
+    "plant.true_masses": Key("floats", (), "true link masses, kg (empty: nominal)", units="kg"),
+    "plant.model_masses": Key(
+        "floats", (), "controller's believed link masses, kg (empty: = true)",
+        units="kg",
+    ),
     "plant.mass_error_scale": Key(
-        "float", 1.0, "model error magnitude s: m̂ = m·(m̂₀/m₀)^s (0 = exact model)", min=0.0
+        "float", 1.0, "model error magnitude s: m̂ = m·(m̂₀/m₀)^s (0 = exact model)", min=0.0,
+        units="1", label="model-error exponent s",
     ),
-    "plant.ft_noise_std": Key("axis", 0.0, "F/T sensor noise std per axis (N, N·m)", min=0.0),
-    "plant.ft_noise_std_rot": Key("float", 0.0, "F/T torque noise std, N·m", min=0.0),
-    "plant.ft_bias": Key("axis", 0.0, "F/T sensor bias per axis (N, N·m)"),
-    "plant.ft_bias_rot": Key("float", 0.0, "F/T torque bias, N·m"),
-    "plant.acc_noise_std": Key("axis", 0.0, "accelerometer noise std (m/s², rad/s²)", min=0.0),
-    "plant.acc_noise_std_rot": Key("float", 0.0, "angular acceleration noise std", min=0.0),
+    "plant.ft_noise_std": Key(
+        "axis", 0.0, "F/T sensor noise std per axis (N, N·m)", min=0.0,
+        units="N", label="F/T noise std",
+    ),
+    "plant.ft_noise_std_rot": Key("float", 0.0, "F/T torque noise std, N·m", min=0.0, units="N·m"),
+    "plant.ft_bias": Key("axis", 0.0, "F/T sensor bias per axis (N, N·m)", units="N"),
+    "plant.ft_bias_rot": Key("float", 0.0, "F/T torque bias, N·m", units="N·m"),
+    "plant.acc_noise_std": Key(
+        "axis", 0.0, "accelerometer noise std (m/s², rad/s²)", min=0.0,
+        units="m/s²", label="accelerometer noise std",
+    ),
+    "plant.acc_noise_std_rot": Key(
+        "float", 0.0, "angular acceleration noise std", min=0.0,
+        units="rad/s²",
+    ),
     "plant.dls_threshold": Key(
-        "float", 0.01, "manipulability below which damped least squares switches on", min=0.0
+        "float", 0.01, "manipulability below which damped least squares switches on", min=0.0,
+        units="1",
     ),
-    "plant.dls_damping": Key("float", 0.05, "DLS damping k at zero manipulability", min=0.0),
+    "plant.dls_damping": Key(
+        "float", 0.05, "DLS damping k at zero manipulability", min=0.0,
+        units="1",
+    ),
     "plant.kinematics": Key(
         "str", "auto", "kinematics path: auto (unrolled chain where the model is a serial hinge "
         "chain, else MJX), mjx (MJX's general pipeline), chain (demand the chain)",
         choices=KINEMATICS,
     ),
     "plant.torque_limit_scale": Key(
-        "float", 1.0, "scales the actuators' torque limits (0: no saturation)", min=0.0
+        "float", 1.0, "scales the actuators' torque limits (0: no saturation)", min=0.0,
+        units="1", label="torque-limit scale",
     ),
     # --- admittance (SPEC §3)
-    "admittance.M": Key("axis", 10.0, "desired inertia M_d, kg", gt=0.0),
-    "admittance.M_rot": Key("float", 0.05, "desired rotational inertia, kg·m²", gt=0.0),
-    "admittance.f_n": Key("axis", 5.0, "nominal force f_n, N", gt=0.0),
-    "admittance.f_n_rot": Key("float", 0.5, "nominal torque, N·m", gt=0.0),
-    "admittance.xdot_max": Key("axis", 0.1, "power-envelope speed limit, m/s", gt=0.0),
-    "admittance.xdot_max_rot": Key("float", 0.5, "angular speed limit, rad/s", gt=0.0),
-    "admittance.xdot_min": Key("axis", 0.02, "low-speed threshold of variable damping, m/s", gt=0.0),
-    "admittance.xdot_min_rot": Key("float", 0.05, "low angular-speed threshold, rad/s", gt=0.0),
-    "admittance.K_c": Key("axis", 50.0, "base stiffness K_c (following), N/m", min=0.0),
-    "admittance.K_c_rot": Key("float", 5.0, "base rotational stiffness, N·m/rad", min=0.0),
-    "admittance.gamma": Key("axis", 20.0, "stiffness growth with |f_h| (eq. 3), 1/m", min=0.0),
-    "admittance.gamma_rot": Key("float", 0.0, "rotational stiffness growth, 1/rad", min=0.0),
-    "admittance.mu": Key("float", 0.5, "passivity margin μ of eq. 6, 0 < μ < 1", gt=0.0, max=1.0),
-    "admittance.eps": Key("float", 1e-6, "ε of the discrete passivity limit, m²", gt=0.0),
+    "admittance.M": Key(
+        "axis", 10.0, "desired inertia M_d, kg", gt=0.0,
+        units="kg", label="desired inertia M_d", train=Train("M", 0.5, 100.0, "always"),
+    ),
+    "admittance.M_rot": Key(
+        "float", 0.05, "desired rotational inertia, kg·m²", gt=0.0,
+        units="kg·m²",
+    ),
+    "admittance.f_n": Key(
+        "axis", 5.0, "nominal force f_n, N", gt=0.0,
+        units="N", label="nominal force f_n",
+    ),
+    "admittance.f_n_rot": Key("float", 0.5, "nominal torque, N·m", gt=0.0, units="N·m"),
+    "admittance.xdot_max": Key(
+        "axis", 0.1, "power-envelope speed limit, m/s", gt=0.0,
+        units="m/s", label="speed limit ẋ_max", reading=("mm/s", 1000.0),
+    ),
+    "admittance.xdot_max_rot": Key(
+        "float", 0.5, "angular speed limit, rad/s", gt=0.0,
+        units="rad/s",
+    ),
+    "admittance.xdot_min": Key(
+        "axis", 0.02, "low-speed threshold of variable damping, m/s", gt=0.0,
+        units="m/s", label="low-speed threshold ẋ_min", reading=("mm/s", 1000.0),
+    ),
+    "admittance.xdot_min_rot": Key(
+        "float", 0.05, "low angular-speed threshold, rad/s", gt=0.0,
+        units="rad/s",
+    ),
+    "admittance.K_c": Key(
+        "axis", 50.0, "base stiffness K_c (following), N/m", min=0.0,
+        units="N/m",
+    ),
+    "admittance.K_c_rot": Key(
+        "float", 5.0, "base rotational stiffness, N·m/rad", min=0.0,
+        units="N·m/rad",
+    ),
+    "admittance.gamma": Key(
+        "axis", 20.0, "stiffness growth with |f_h| (eq. 3), 1/m", min=0.0,
+        units="1/m",
+    ),
+    "admittance.gamma_rot": Key(
+        "float", 0.0, "rotational stiffness growth, 1/rad", min=0.0,
+        units="1/rad",
+    ),
+    "admittance.mu": Key(
+        "float", 0.5, "passivity margin μ of eq. 6, 0 < μ < 1", gt=0.0, max=1.0,
+        units="1",
+    ),
+    "admittance.eps": Key(
+        "float", 1e-6, "ε of the discrete passivity limit, m²", gt=0.0,
+        units="m²",
+    ),
     # --- reference trajectory (following): x_r = x0 + A sin(2π f t + phase)
-    "reference.amplitude": Key("axis", 0.05, "reference sinusoid amplitude, m", min=0.0),
-    "reference.amplitude_rot": Key("float", 0.0, "rotational amplitude, rad", min=0.0),
-    "reference.freq": Key("axis", 0.25, "reference frequency, Hz", min=0.0),
-    "reference.freq_rot": Key("float", 0.0, "rotational reference frequency, Hz", min=0.0),
-    "reference.phase": Key("axis", 0.0, "reference phase, rad"),
-    "reference.phase_rot": Key("float", 0.0, "rotational reference phase, rad"),
+    "reference.amplitude": Key(
+        "axis", 0.05, "reference sinusoid amplitude, m", min=0.0,
+        units="m",
+    ),
+    "reference.amplitude_rot": Key(
+        "float", 0.0, "rotational amplitude, rad", min=0.0,
+        units="rad",
+    ),
+    "reference.freq": Key("axis", 0.25, "reference frequency, Hz", min=0.0, units="Hz"),
+    "reference.freq_rot": Key(
+        "float", 0.0, "rotational reference frequency, Hz", min=0.0,
+        units="Hz",
+    ),
+    "reference.phase": Key("axis", 0.0, "reference phase, rad", units="rad"),
+    "reference.phase_rot": Key("float", 0.0, "rotational reference phase, rad", units="rad"),
     # --- controller (SPEC §4–5)
-    "controller.surface": Key("str", "proposed", "sliding surface", choices=SURFACES),
-    "controller.gain": Key("str", "reachability", "sliding gain law", choices=GAINS),
-    "controller.bound": Key("str", "corrected", "‖ẍ_s‖ in eq. 31", choices=BOUNDS),
-    "controller.switching": Key("str", "variable", "switching function", choices=SWITCHINGS),
-    "controller.K": Key("axis", 20.0, "constant sliding gain K, N", min=0.0),
-    "controller.K_rot": Key("float", 0.2, "rotational constant gain, N·m", min=0.0),
-    "controller.phi": Key("axis", 0.1, "boundary layer φ (saturation), m/s", gt=0.0),
-    "controller.phi_rot": Key("float", 0.2, "rotational boundary layer, rad/s", gt=0.0),
-    "controller.lam": Key("axis", 250.0, "variable-layer bandwidth λ (eq. 48), 1/s", gt=0.0),
-    "controller.lam_rot": Key("float", 1.0, "rotational λ (K/φ slope), N·m·s/rad", gt=0.0),
-    "controller.Lambda": Key("axis", 10.0, "conventional surface slope Λ (eq. 9), 1/s", min=0.0),
-    "controller.Lambda_rot": Key("float", 10.0, "rotational Λ, 1/s", min=0.0),
+    "controller.surface": Key(
+        "str", "proposed", "sliding surface", choices=SURFACES,
+        label="sliding surface",
+    ),
+    "controller.gain": Key(
+        "str", "reachability", "sliding gain law", choices=GAINS,
+        label="gain law",
+    ),
+    "controller.bound": Key(
+        "str", "corrected", "‖ẍ_s‖ in eq. 31", choices=BOUNDS,
+        label="‖ẍ_s‖ bound",
+    ),
+    "controller.switching": Key(
+        "str", "variable", "switching function", choices=SWITCHINGS,
+        label="switching function",
+    ),
+    "controller.K": Key(
+        "axis", 20.0, "constant sliding gain K, N", min=0.0,
+        units="N", label="sliding gain K", train=Train("K", 0.5, 500.0, "gain=constant"),
+    ),
+    "controller.K_rot": Key("float", 0.2, "rotational constant gain, N·m", min=0.0, units="N·m"),
+    "controller.phi": Key(
+        "axis", 0.1, "boundary layer φ (saturation), m/s", gt=0.0,
+        units="m/s",
+        label="boundary layer φ",
+        reading=("mm/s", 1000.0),
+        train=Train("phi", 0.001, 1.0, "switching=saturation"),
+    ),
+    "controller.phi_rot": Key(
+        "float", 0.2, "rotational boundary layer, rad/s", gt=0.0,
+        units="rad/s",
+    ),
+    "controller.lam": Key(
+        "axis", 250.0, "variable-layer bandwidth λ (eq. 48), 1/s", gt=0.0,
+        units="1/s",
+        label="layer bandwidth λ",
+        train=Train("lam", 10.0, 2500.0, "switching=variable"),
+    ),
+    "controller.lam_rot": Key(
+        "float", 1.0, "rotational λ (K/φ slope), N·m·s/rad", gt=0.0,
+        units="N·m·s/rad",
+    ),
+    "controller.Lambda": Key(
+        "axis", 10.0, "conventional surface slope Λ (eq. 9), 1/s", min=0.0,
+        units="1/s",
+        label="surface slope Λ",
+        train=Train("Lambda", 0.1, 200.0, "surface=conventional"),
+    ),
+    "controller.Lambda_rot": Key("float", 10.0, "rotational Λ, 1/s", min=0.0, units="1/s"),
     "controller.afc": Key("bool", False, "acceleration feedback (eq. 52)"),
-    "controller.Q": Key("axis", 3.0, "acceleration-error gain Q (eq. 52)", min=0.0),
-    "controller.Q_rot": Key("float", 0.0, "rotational Q", min=0.0),
-    "controller.filter": Key("str", "lowpass_psmf", "filter on ẍ_meas and ẍ_s", choices=FILTERS),
-    "controller.filter_fc": Key("float", 30.0, "second-order low-pass cut-off, Hz", gt=0.0),
-    "controller.psmf_R": Key("float", 2000.0, "PSMF acceleration bound R, (m/s²)/s²", gt=0.0),
-    "controller.delta_H": Key("axis", 2.0, "δ_H: bound on ‖ΔH_w‖ per axis, kg", min=0.0),
-    "controller.delta_H_rot": Key("float", 0.01, "rotational δ_H, kg·m²", min=0.0),
-    "controller.delta_S": Key("axis", 1.0, "δ_S, N", min=0.0),
-    "controller.delta_S_rot": Key("float", 0.01, "rotational δ_S, N·m", min=0.0),
-    "controller.delta_G": Key("axis", 0.0, "δ_G, N", min=0.0),
-    "controller.delta_G_rot": Key("float", 0.0, "rotational δ_G, N·m", min=0.0),
-    "controller.delta": Key("axis", 2.0, "δ: other uncertainty, N", min=0.0),
-    "controller.delta_rot": Key("float", 0.02, "rotational δ, N·m", min=0.0),
-    "controller.eta": Key("axis", 1.0, "η of the η-reachability condition, N", min=0.0),
-    "controller.eta_rot": Key("float", 0.01, "rotational η, N·m", min=0.0),
-    "controller.delta_scale": Key("float", 1.0, "multiplies δ_H, δ_S, δ_G, δ (sweeps)", min=0.0),
-    "controller.bound_f_max": Key("float", 10.0, "‖f_h‖ bound used for D_max, K_max, N", gt=0.0),
-    "controller.posture_kp": Key("float", 5.0, "null-space joint centering, N·m/rad", min=0.0),
-    "controller.posture_kd": Key("float", 1.0, "null-space joint damping, N·m·s/rad", min=0.0),
+    "controller.Q": Key(
+        "axis", 3.0, "acceleration-error gain Q (eq. 52)", min=0.0,
+        units="1", label="acceleration-feedback gain Q", train=Train("Q", 0.0, 10.0, "afc"),
+    ),
+    "controller.Q_rot": Key("float", 0.0, "rotational Q", min=0.0, units="1"),
+    "controller.filter": Key(
+        "str", "lowpass_psmf", "filter on ẍ_meas and ẍ_s", choices=FILTERS,
+        label="acceleration filter",
+    ),
+    "controller.filter_fc": Key(
+        "float", 30.0, "second-order low-pass cut-off, Hz", gt=0.0,
+        units="Hz", label="filter cut-off", train=Train("filter_fc", 1.0, 200.0, "lowpass"),
+    ),
+    "controller.psmf_R": Key(
+        "float", 2000.0, "PSMF acceleration bound R, (m/s²)/s²", gt=0.0,
+        units="m/s⁴", label="PSMF bound R", train=Train("psmf_R", 10.0, 100000.0, "psmf"),
+    ),
+    "controller.delta_H": Key(
+        "axis", 2.0, "δ_H: bound on ‖ΔH_w‖ per axis, kg", min=0.0,
+        units="kg", train=Train("delta_H", 0.001, 100.0, "gain=reachability"),
+    ),
+    "controller.delta_H_rot": Key("float", 0.01, "rotational δ_H, kg·m²", min=0.0, units="kg·m²"),
+    "controller.delta_S": Key(
+        "axis", 1.0, "δ_S, N", min=0.0,
+        units="N", train=Train("delta_S", 0.001, 50.0, "gain=reachability"),
+    ),
+    "controller.delta_S_rot": Key("float", 0.01, "rotational δ_S, N·m", min=0.0, units="N·m"),
+    "controller.delta_G": Key(
+        "axis", 0.0, "δ_G, N", min=0.0,
+        units="N", train=Train("delta_G", 0.0, 50.0, "gain=reachability"),
+    ),
+    "controller.delta_G_rot": Key("float", 0.0, "rotational δ_G, N·m", min=0.0, units="N·m"),
+    "controller.delta": Key(
+        "axis", 2.0, "δ: other uncertainty, N", min=0.0,
+        units="N", train=Train("delta", 0.001, 50.0, "gain=reachability"),
+    ),
+    "controller.delta_rot": Key("float", 0.02, "rotational δ, N·m", min=0.0, units="N·m"),
+    "controller.eta": Key(
+        "axis", 1.0, "η of the η-reachability condition, N", min=0.0,
+        units="N",
+        label="reachability margin η",
+        train=Train("eta", 0.001, 50.0, "gain=reachability"),
+    ),
+    "controller.eta_rot": Key("float", 0.01, "rotational η, N·m", min=0.0, units="N·m"),
+    "controller.delta_scale": Key(
+        "float", 1.0, "multiplies δ_H, δ_S, δ_G, δ (sweeps)", min=0.0,
+        units="1", label="uncertainty-bound scale",
+    ),
+    "controller.bound_f_max": Key(
+        "float", 10.0, "‖f_h‖ bound used for D_max, K_max, N", gt=0.0,
+        units="N",
+    ),
+    "controller.posture_kp": Key(
+        "float", 5.0, "null-space joint centering, N·m/rad", min=0.0,
+        units="N·m/rad",
+    ),
+    "controller.posture_kd": Key(
+        "float", 1.0, "null-space joint damping, N·m·s/rad", min=0.0,
+        units="N·m·s/rad",
+    ),
     # --- control law and its baselines (vacjax.control.baseline, vacjax.control.super_twisting)
     "controller.law": Key(
         "str", "smc", "control law: smc (eq. 30/52), admittance-ct (admittance + computed-torque "
@@ -154,25 +308,35 @@ SCHEMA: dict[str, Key] = {
         "model, or ideal (oracle: true model and force, deadbeat velocity tracking)",
         choices=INNER_LOOPS,
     ),
-    "controller.kv": Key("axis", 40.0, "admittance-ct velocity gain K_v, 1/s", gt=0.0),
+    "controller.kv": Key(
+        "axis", 40.0, "admittance-ct velocity gain K_v, 1/s", gt=0.0,
+        units="1/s", train=Train("kv", 1.0, 2000.0, "law=admittance-ct"),
+    ),
     "controller.kv_rot": Key("float", 40.0, "rotational K_v, 1/s", gt=0.0),
-    "controller.kp": Key("axis", 400.0, "admittance-ct position gain K_p, 1/s²", gt=0.0),
+    "controller.kp": Key(
+        "axis", 400.0, "admittance-ct position gain K_p, 1/s²", gt=0.0,
+        units="1/s²", train=Train("kp", 1.0, 1000000.0, "law=admittance-ct"),
+    ),
     "controller.kp_rot": Key("float", 400.0, "rotational K_p, 1/s²", gt=0.0),
     "controller.ft_filter_coefficient": Key(
         "float", 1.0, "F/T exponential smoothing α as ros2's filter_coefficient: "
         "f ← α f_meas + (1 − α) f (1: no filter)", gt=0.0, max=1.0,
+        units="1",
     ),
     "controller.st_L": Key(
         "axis", 20.0, "super-twisting: bound L on |dρ/dt|, the perturbation's derivative "
         "in σ̇ = w + ρ, m/s³", gt=0.0,
+        units="m/s³", train=Train("st_L", 0.1, 10000.0, "law=super-twisting"),
     ),
     "controller.st_L_rot": Key("float", 20.0, "rotational L, rad/s³", gt=0.0),
     "controller.st_k1": Key(
-        "float", 1.5, "super-twisting k₁ = st_k1·√L (Levant 1998's tuning)", gt=0.0
+        "float", 1.5, "super-twisting k₁ = st_k1·√L (Levant 1998's tuning)", gt=0.0,
+        units="1", train=Train("st_k1", 0.1, 20.0, "law=super-twisting"),
     ),
     "controller.st_k2": Key(
         "float", 1.1, "super-twisting k₂ = st_k2·L; > 1 so that k₂ > L (Moreno & Osorio 2012)",
         gt=1.0,
+        units="1",
     ),
     "controller.st_adaptive": Key(
         "bool", False, "super-twisting: L(t) = st_L + λ K⁰(t)/ĥ_ii from the reachability gain "
@@ -182,9 +346,15 @@ SCHEMA: dict[str, Key] = {
         "str", "variable", "admittance: variable (eq. 2–6) or fixed M/D/K per axis as ros2's "
         "admittance_controller", choices=ADMITTANCE_LAWS,
     ),
-    "admittance.D_fixed": Key("axis", 100.0, "fixed admittance damping D, N·s/m", gt=0.0),
+    "admittance.D_fixed": Key(
+        "axis", 100.0, "fixed admittance damping D, N·s/m", gt=0.0,
+        units="N·s/m",
+    ),
     "admittance.D_fixed_rot": Key("float", 2.0, "fixed rotational damping, N·m·s/rad", gt=0.0),
-    "admittance.K_fixed": Key("axis", 0.0, "fixed admittance stiffness K, N/m", min=0.0),
+    "admittance.K_fixed": Key(
+        "axis", 0.0, "fixed admittance stiffness K, N/m", min=0.0,
+        units="N/m",
+    ),
     "admittance.K_fixed_rot": Key("float", 0.0, "fixed rotational stiffness, N·m/rad", min=0.0),
     # --- human force (SPEC §6)
     "force.profile": Key("str", "paper-push", "named force profile or 'random'"),
@@ -192,65 +362,94 @@ SCHEMA: dict[str, Key] = {
     "force.axes": Key(
         "floats", (), "task axes of the random family, e.g. [0, 1, 2] (empty: [force.axis])"
     ),
-    "force.scale": Key("float", 1.0, "multiplies the profile", min=0.0),
+    "force.scale": Key("float", 1.0, "multiplies the profile", min=0.0, units="1"),
     "force.params": Key("table", {}, "profile parameters (see vacjax.sim.forces)"),
     "force.file": Key("str", "", "recorded force data for profile 'file': CSV (t, fx … tz), "
                       "or a ROS 2 bag / .mcap of WrenchStamped"),
     "force.topic": Key("str", "", "WrenchStamped topic of a bag (empty: its only one)"),
     # --- the arm-impedance human (force.profile = "human"; vacjax/sim/human.py has the model
     # and the typical ranges with their sources)
-    "human.target": Key("axis", 0.0, "intended displacement of the reach from the start, m"),
+    "human.target": Key(
+        "axis", 0.0, "intended displacement of the reach from the start, m",
+        units="m",
+    ),
     "human.target_rot": Key("float", 0.0, "intended rotation, rad"),
-    "human.start": Key("float", 0.5, "onset of the minimum-jerk reach, s", min=0.0),
-    "human.duration": Key("float", 2.0, "duration of the reach, s", gt=0.0),
-    "human.K": Key("axis", 300.0, "arm stiffness K_h (relaxed: 100-800), N/m", min=0.0),
+    "human.start": Key("float", 0.5, "onset of the minimum-jerk reach, s", min=0.0, units="s"),
+    "human.duration": Key("float", 2.0, "duration of the reach, s", gt=0.0, units="s"),
+    "human.K": Key(
+        "axis", 300.0, "arm stiffness K_h (relaxed: 100-800), N/m", min=0.0,
+        units="N/m",
+    ),
     "human.K_rot": Key("float", 0.0, "wrist stiffness, N·m/rad (0: no wrist torque)", min=0.0),
-    "human.K_final": Key("axis", 300.0, "stiffness after co-contraction, N/m", min=0.0),
+    "human.K_final": Key(
+        "axis", 300.0, "stiffness after co-contraction, N/m", min=0.0,
+        units="N/m",
+    ),
     "human.K_final_rot": Key("float", 0.0, "wrist stiffness after co-contraction, N·m/rad",
                              min=0.0),
     "human.stiffen_start": Key("float", 0.0, "onset of the co-contraction ramp, s", min=0.0),
     "human.stiffen_time": Key("float", 0.0, "length of the ramp K -> K_final, s (0: none)",
-                              min=0.0),
-    "human.D": Key("axis", 20.0, "arm damping D_h at K (scales as sqrt K), N·s/m", min=0.0),
+                              min=0.0,
+        units="s",),
+    "human.D": Key(
+        "axis", 20.0, "arm damping D_h at K (scales as sqrt K), N·s/m", min=0.0,
+        units="N·s/m",
+    ),
     "human.D_rot": Key("float", 0.0, "wrist damping, N·m·s/rad", min=0.0),
-    "human.M": Key("axis", 1.5, "hand mass moving with the handle M_h, kg", min=0.0),
+    "human.M": Key("axis", 1.5, "hand mass moving with the handle M_h, kg", min=0.0, units="kg"),
     "human.M_rot": Key("float", 0.0, "hand rotational inertia, kg·m²", min=0.0),
     # --- contact with a surface (vacjax/sim/environment.py)
     "env.wall": Key("bool", False, "a flat surface the tool can touch"),
     "env.normal": Key("floats", (), "direction into the surface in the translational axes"),
     "env.offset": Key("float", 0.1, "distance of the surface from the start along the normal, m",
-                      min=0.0),
-    "env.K": Key("float", 1e4, "surface stiffness, N/m", min=0.0),
-    "env.D": Key("float", 50.0, "surface damping, N·s/m", min=0.0),
+                      min=0.0,
+        units="m",),
+    "env.K": Key("float", 1e4, "surface stiffness, N/m", min=0.0, units="N/m"),
+    "env.D": Key("float", 50.0, "surface damping, N·s/m", min=0.0, units="N·s/m"),
     # --- sensor, actuator and friction models (every default is the idealised loop)
     "sensor.accel": Key(
         "str", "delayed", "accelerometer: delayed (sensor.accel_delay steps old) or exact (the "
         "acceleration this step's torque produces: eq. 52's loop solved in the step)",
         choices=ACCELEROMETERS,
     ),
-    "sensor.accel_delay": Key("int", 1, "accelerometer latency (delayed), steps", min=1),
+    "sensor.accel_delay": Key(
+        "int", 1, "accelerometer latency (delayed), steps", min=1,
+        units="steps",
+    ),
     "sensor.accel_bandwidth_hz": Key(
-        "float", 0.0, "accelerometer's first-order low-pass, Hz (0: ideal)", min=0.0
+        "float", 0.0, "accelerometer's first-order low-pass, Hz (0: ideal)", min=0.0,
+        units="Hz",
     ),
     "sensor.ft_rate_hz": Key(
         "float", 0.0, "F/T sample rate with sample-and-hold, Hz (0: every step); the F/T noise "
         "std is per sample at this rate", min=0.0,
+        units="Hz",
     ),
-    "sensor.ft_delay": Key("float", 0.0, "F/T latency, s (a whole number of steps)", min=0.0),
-    "actuator.delay": Key("float", 0.0, "joint torque latency, s (a whole number of steps)", min=0.0),
+    "sensor.ft_delay": Key(
+        "float", 0.0, "F/T latency, s (a whole number of steps)", min=0.0,
+        units="s",
+    ),
+    "actuator.delay": Key(
+        "float", 0.0, "joint torque latency, s (a whole number of steps)", min=0.0,
+        units="s",
+    ),
     "actuator.bandwidth_hz": Key(
-        "float", 0.0, "first-order lag of the joint torque, Hz (0: none)", min=0.0
+        "float", 0.0, "first-order lag of the joint torque, Hz (0: none)", min=0.0,
+        units="Hz",
     ),
     "plant.friction_viscous": Key(
         "floats", (), "viscous joint friction per joint, N·m·s/rad (empty: none); unknown to the "
         "controller", min=0.0,
+        units="N·m·s/rad",
     ),
     "plant.friction_coulomb": Key(
         "floats", (), "Coulomb joint friction per joint, N·m (empty: none), smooth: "
         "F_c tanh(q̇/plant.friction_velocity)", min=0.0,
+        units="N·m",
     ),
     "plant.friction_velocity": Key(
-        "float", 0.01, "regularisation velocity of the smooth Coulomb friction, rad/s", gt=0.0
+        "float", 0.01, "regularisation velocity of the smooth Coulomb friction, rad/s", gt=0.0,
+        units="rad/s",
     ),
     "controller.bound_coupling": Key(
         "str", "axis", "eq. 31 per axis (δ_H,i|ẍ_s,i|) or per row with every cross term "
@@ -259,14 +458,24 @@ SCHEMA: dict[str, Key] = {
     "controller.delta_H_rows": Key(
         "floats", (), "rows bound: |ΔH_w,ij| ≤ δ_H,ij, n×n row-major, kg, kg·m, kg·m² (empty: "
         "δ_H on the diagonal, 0 off it)", min=0.0,
+        units="kg",
     ),
     # --- metrics (SPEC §7)
     # 0.5 s: the planar arms' start-up gravity sag (the same under every method, over by ~0.3 s)
     # would otherwise dominate vel_rmse and decide comparisons that are about the steady loop.
-    "metrics.transient": Key("float", 0.5, "initial time discarded from metrics, s", min=0.0),
-    "metrics.hf_cutoff": Key("float", 50.0, "cut-off of chatter_hf, Hz", gt=0.0),
-    "metrics.vel_runaway": Key("float", 5.0, "|ẋ| above which an instance diverged, m/s", gt=0.0),
-    "metrics.qdot_runaway": Key("float", 50.0, "|q̇| above which an instance diverged, rad/s", gt=0.0),
+    "metrics.transient": Key(
+        "float", 0.5, "initial time discarded from metrics, s", min=0.0,
+        units="s",
+    ),
+    "metrics.hf_cutoff": Key("float", 50.0, "cut-off of chatter_hf, Hz", gt=0.0, units="Hz"),
+    "metrics.vel_runaway": Key(
+        "float", 5.0, "|ẋ| above which an instance diverged, m/s", gt=0.0,
+        units="m/s",
+    ),
+    "metrics.qdot_runaway": Key(
+        "float", 50.0, "|q̇| above which an instance diverged, rad/s", gt=0.0,
+        units="rad/s",
+    ),
     # --- model: a user's own arm (sim.model a path); checked by _resolve_model
     "model.site": Key("str", "handle", "task site (or body) the human holds"),
     "model.task": Key("str", "spatial", "'planar' (parallel joint axes) or 'spatial' (6-D)",
@@ -274,7 +483,9 @@ SCHEMA: dict[str, Key] = {
     "model.q0": Key("floats", (), "default posture, rad (empty: first keyframe, else qpos0)"),
     "model.links": Key("strs", (), "body names whose masses vary (empty: bodies with a joint)"),
     "model.payload": Key("float", 0.0, "point mass welded at the site, kg", min=0.0),
-    "metrics.osc_cutoff": Key("float", 3.0, "cut-off of the coupled-oscillation index, Hz", gt=0.0),
+    "metrics.osc_cutoff": Key(
+        "float", 3.0, "cut-off of the coupled-oscillation index, Hz", gt=0.0,
+    ),
     "metrics.osc_window": Key("float", 0.25, "window of the coupled-oscillation index, s", gt=0.0),
     "metrics.target_tol": Key("float", 0.01, "tolerance of time_to_target, m", gt=0.0),
 }
@@ -282,46 +493,6 @@ SCHEMA: dict[str, Key] = {
 SECTIONS = ("sim", "plant", "admittance", "reference", "controller", "force", "metrics", "model",
             "human", "env", "sensor", "actuator")
 
-# Units of every key, as a reader writes them (the data files get UDUNITS text through
-# vacjax.cf.udunits). Per-axis keys give the translational unit; their ``_rot`` twin the
-# rotational one.
-UNITS: dict[str, str] = {
-    "sim.dt": "s", "sim.duration": "s", "sim.record_every": "steps", "sim.q0": "rad",
-    "plant.true_masses": "kg", "plant.model_masses": "kg", "plant.mass_error_scale": "1",
-    "plant.ft_noise_std": "N", "plant.ft_noise_std_rot": "N·m", "plant.ft_bias": "N",
-    "plant.ft_bias_rot": "N·m", "plant.acc_noise_std": "m/s²",
-    "plant.acc_noise_std_rot": "rad/s²", "plant.dls_threshold": "1", "plant.dls_damping": "1",
-    "plant.torque_limit_scale": "1",
-    "admittance.M": "kg", "admittance.M_rot": "kg·m²", "admittance.f_n": "N",
-    "admittance.f_n_rot": "N·m", "admittance.xdot_max": "m/s", "admittance.xdot_max_rot": "rad/s",
-    "admittance.xdot_min": "m/s", "admittance.xdot_min_rot": "rad/s", "admittance.K_c": "N/m",
-    "admittance.K_c_rot": "N·m/rad", "admittance.gamma": "1/m", "admittance.gamma_rot": "1/rad",
-    "admittance.mu": "1", "admittance.eps": "m²",
-    "reference.amplitude": "m", "reference.amplitude_rot": "rad", "reference.freq": "Hz",
-    "reference.freq_rot": "Hz", "reference.phase": "rad", "reference.phase_rot": "rad",
-    "controller.K": "N", "controller.K_rot": "N·m", "controller.phi": "m/s",
-    "controller.phi_rot": "rad/s", "controller.lam": "1/s", "controller.lam_rot": "N·m·s/rad",
-    "controller.Lambda": "1/s", "controller.Lambda_rot": "1/s", "controller.Q": "1",
-    "controller.Q_rot": "1", "controller.filter_fc": "Hz", "controller.psmf_R": "m/s⁴",
-    "controller.delta_H": "kg", "controller.delta_H_rot": "kg·m²", "controller.delta_S": "N",
-    "controller.delta_S_rot": "N·m", "controller.delta_G": "N", "controller.delta_G_rot": "N·m",
-    "controller.delta": "N", "controller.delta_rot": "N·m", "controller.eta": "N",
-    "controller.eta_rot": "N·m", "controller.delta_scale": "1", "controller.bound_f_max": "N",
-    "controller.posture_kp": "N·m/rad", "controller.posture_kd": "N·m·s/rad",
-    "force.scale": "1", "metrics.transient": "s", "metrics.hf_cutoff": "Hz",
-    "metrics.vel_runaway": "m/s", "metrics.qdot_runaway": "rad/s",
-    "controller.kv": "1/s", "controller.kp": "1/s²", "controller.st_L": "m/s³",
-    "controller.st_k1": "1", "controller.st_k2": "1", "controller.ft_filter_coefficient": "1",
-    "admittance.D_fixed": "N·s/m", "admittance.K_fixed": "N/m",
-    "human.K": "N/m", "human.K_final": "N/m", "human.D": "N·s/m", "human.M": "kg",
-    "human.target": "m", "human.duration": "s", "human.start": "s", "human.stiffen_time": "s",
-    "env.K": "N/m", "env.D": "N·s/m", "env.offset": "m",
-    "sensor.accel_delay": "steps", "sensor.accel_bandwidth_hz": "Hz", "sensor.ft_rate_hz": "Hz",
-    "sensor.ft_delay": "s", "actuator.delay": "s", "actuator.bandwidth_hz": "Hz",
-    "plant.friction_viscous": "N·m·s/rad", "plant.friction_coulomb": "N·m",
-    "plant.friction_velocity": "rad/s", "controller.delta_H_rows": "kg",
-}
-SCHEMA = {k: dataclasses.replace(f, units=UNITS.get(k, "")) for k, f in SCHEMA.items()}
 
 
 # --------------------------------------------------------------------------------------------

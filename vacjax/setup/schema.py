@@ -14,12 +14,23 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Mapping, NamedTuple
 
 from vacjax.errors import ConfigError  # noqa: F401  (re-exported)
 
 KINDS = ("int", "float", "bool", "str", "floats", "ints", "strs", "range", "axis", "table")
 
+
+
+class Train(NamedTuple):
+    """A key's trainable range: the :class:`vacjax.types.Params` field it sets, its default
+    bounds ``lo``..``hi`` in the key's units, and when it has an effect (``uses``: ``always``,
+    ``afc``, ``lowpass``, ``psmf`` or ``key_suffix=choice`` such as ``gain=reachability``)."""
+
+    param: str
+    lo: float
+    hi: float
+    uses: str
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,7 +42,12 @@ class Field:
     (per-axis vector or scalar, resolved by the config) | ``table``. Numeric bounds (``min``/
     ``max`` inclusive, ``gt``/``lt`` exclusive) apply to a number and to each entry of a list.
     ``optional``: the key may be absent/None (no default value). ``units`` are human-readable
-    (``m/s²``); :func:`vacjax.cf.udunits` turns them into UDUNITS text for data files."""
+    (``m/s²``); :func:`vacjax.cf.udunits` turns them into UDUNITS text for data files.
+    ``label``: the name a paper gives the quantity (figures and tables; empty: the doc's first
+    clause); ``reading``: (unit, scale) people read it in, where not ``units`` (``("mm/s",
+    1e3)``); ``train``: its trainable range (:class:`Train`), None where it is not trainable.
+    Every number is declared here once: the schema, units, labels, trainables and docs/config.md
+    are derived from these fields."""
 
     kind: str
     default: Any
@@ -47,6 +63,9 @@ class Field:
     max_len: int | None = None
     monotone: bool = False
     optional: bool = False
+    label: str = ""
+    reading: tuple[str, float] | None = None
+    train: Train | None = None
 
     def __post_init__(self):
         if self.kind not in KINDS:  # a schema bug, not user input
@@ -269,6 +288,8 @@ def table_markdown(fields: Mapping[str, Field], prefix: str = "") -> list[str]:
         extra = ""
         if f.choices and f.kind == "str":
             extra = " One of " + ", ".join(f"`{c}`" for c in f.choices) + "."
+        if f.train is not None:
+            extra += f" Trainable in [{f.train.lo:g}, {f.train.hi:g}]."
         default = f.describe_default().replace("|", "\\|")
         rows.append(f"| `{prefix}{k}` | `{default}` | {f.units or ''} | {doc}.{extra} |"
                     .replace("..", "."))

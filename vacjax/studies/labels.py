@@ -141,56 +141,29 @@ METRICS: dict[str, Label] = {
                              "oscillation (≥ 25 Hz for 0.2 s): bounded, so never 'diverged'"),
 }
 
-# Keys a study sweeps or tunes, named as a paper would name them; the rest fall back to the
-# schema's text.
-_CONFIG: dict[str, Label] = {
-    "plant.mass_error_scale": Label("model-error exponent s", "1"),
-    "plant.ft_noise_std": Label("F/T noise std", "N"),
-    "plant.acc_noise_std": Label("accelerometer noise std", "m/s²"),
-    "plant.torque_limit_scale": Label("torque-limit scale", "1"),
-    "admittance.M": Label("desired inertia M_d", "kg"),
-    "admittance.f_n": Label("nominal force f_n", "N"),
-    "admittance.xdot_max": Label("speed limit ẋ_max", "m/s", **_MMS),
-    "admittance.xdot_min": Label("low-speed threshold ẋ_min", "m/s", **_MMS),
-    "controller.K": Label("sliding gain K", "N"),
-    "controller.phi": Label("boundary layer φ", "m/s", **_MMS),
-    "controller.lam": Label("layer bandwidth λ", "1/s"),
-    "controller.Lambda": Label("surface slope Λ", "1/s"),
-    "controller.Q": Label("acceleration-feedback gain Q", "1"),
-    "controller.filter_fc": Label("filter cut-off", "Hz"),
-    "controller.psmf_R": Label("PSMF bound R", "m/s⁴"),
-    "controller.delta_scale": Label("uncertainty-bound scale", "1"),
-    "controller.eta": Label("reachability margin η", "N"),
-    "controller.surface": Label("sliding surface"),
-    "controller.gain": Label("gain law"),
-    "controller.bound": Label("‖ẍ_s‖ bound"),
-    "controller.switching": Label("switching function"),
-    "controller.filter": Label("acceleration filter"),
-    "sim.dt": Label("time step", "s", display="ms", scale=1e3),
-    "sim.duration": Label("duration", "s"),
-}
-
-
 def metric(name: str) -> Label:
     """The label of a metric (unknown names label themselves)."""
     return METRICS.get(name, Label(name))
 
 
 def config_key(key: str | None, fallback: str = "") -> Label:
-    """The label of a config key: a curated name, else the first clause of its schema doc."""
+    """The label of a config key, from its declaration: its ``label`` (the name a paper gives
+    it) and reading unit, else the first clause of its doc."""
     if key is None:
         return Label(fallback)
-    if key in _CONFIG:
-        return _CONFIG[key]
     from vacjax.setup import config as config_lib
 
     field = config_lib.SCHEMA.get(key)
     if field is None:
         return Label(key)
+    units = "" if field.kind in ("str", "bool") else field.units
+    display, scale = field.reading if field.reading else (None, 1.0)
+    if field.label:
+        return Label(field.label, units, display=display, scale=scale)
     text = field.doc.split(" (")[0].split(";")[0]
     if field.units and text.endswith(f", {field.units}"):
         text = text[: -len(field.units) - 2]
-    return Label(text, field.units)
+    return Label(text, units, display=display, scale=scale)
 
 
 def statistic(stat: str, name: str) -> Label:

@@ -26,24 +26,10 @@ class Trainable:
     uses: str  # when it has an effect (checked against the config)
 
 
+# every key whose declaration (vacjax.setup.config.SCHEMA) carries a trainable range
 TRAINABLE: dict[str, Trainable] = {
-    "controller.K": Trainable("K", True, 0.5, 500.0, "N", "gain=constant"),
-    "controller.phi": Trainable("phi", True, 1e-3, 1.0, "m/s", "switching=saturation"),
-    "controller.lam": Trainable("lam", True, 10.0, 2500.0, "1/s", "switching=variable"),
-    "controller.Q": Trainable("Q", True, 0.0, 10.0, "1", "afc"),
-    "controller.eta": Trainable("eta", True, 1e-3, 50.0, "N", "gain=reachability"),
-    "controller.delta_H": Trainable("delta_H", True, 1e-3, 100.0, "kg", "gain=reachability"),
-    "controller.delta_S": Trainable("delta_S", True, 1e-3, 50.0, "N", "gain=reachability"),
-    "controller.delta_G": Trainable("delta_G", True, 0.0, 50.0, "N", "gain=reachability"),
-    "controller.delta": Trainable("delta", True, 1e-3, 50.0, "N", "gain=reachability"),
-    "controller.Lambda": Trainable("Lambda", True, 0.1, 200.0, "1/s", "surface=conventional"),
-    "controller.filter_fc": Trainable("filter_fc", False, 1.0, 200.0, "Hz", "lowpass"),
-    "controller.psmf_R": Trainable("psmf_R", False, 10.0, 1e5, "(m/s²)/s²", "psmf"),
-    "admittance.M": Trainable("M", True, 0.5, 100.0, "kg", "always"),
-    "controller.kv": Trainable("kv", True, 1.0, 2000.0, "1/s", "law=admittance-ct"),
-    "controller.kp": Trainable("kp", True, 1.0, 1e6, "1/s²", "law=admittance-ct"),
-    "controller.st_L": Trainable("st_L", True, 0.1, 1e4, "m/s³", "law=super-twisting"),
-    "controller.st_k1": Trainable("st_k1", False, 0.1, 20.0, "1", "law=super-twisting"),
+    key: Trainable(f.train.param, f.kind == "axis", f.train.lo, f.train.hi, f.units, f.train.uses)
+    for key, f in config_lib.SCHEMA.items() if f.train is not None
 }
 # What each control law leaves in use of the sliding-mode entries above: admittance-ct has no
 # surface, gain or layer; super-twisting replaces the gain and the layer by k₁, k₂ but keeps
