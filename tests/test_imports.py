@@ -109,3 +109,43 @@ def test_lazy_public_api_resolves():
             "try:\n    vacjax.nope\nexcept AttributeError as e:\n    assert 'nope' in str(e)\n"
             "else:\n    raise SystemExit('no AttributeError')\n")
     _run_fresh(code)
+
+
+# The floors of the package, bottom first: a module imports only from its own floor or below
+# (module level or inside a function). A module is on the floor of its longest listed prefix.
+FLOORS = (
+    ("vacjax.errors", "vacjax.choices", "vacjax.xla_flags", "vacjax.cf", "vacjax.provenance"),
+    ("vacjax.plant",),
+    ("vacjax.control",),
+    # what the types hold: force profiles, the human and the surface, the sensor and actuator
+    # models' states
+    ("vacjax.sim.forces", "vacjax.sim.environment", "vacjax.sim.human", "vacjax.sim.actuator",
+     "vacjax.sim.guard", "vacjax.sim.reduce", "vacjax.sim.sensing", "vacjax.sim.interaction"),
+    ("vacjax.types",),
+    ("vacjax.sim", "vacjax.api", "vacjax.compile_progress"),
+    ("vacjax.setup",),
+    ("vacjax.outputs",),
+    ("vacjax.studies", "vacjax.bench", "vacjax.experimental", "vacjax.simulate",
+     "vacjax.export_ros2", "vacjax.docs", "vacjax.arm"),
+    ("vacjax.cli", "vacjax.__main__", "vacjax"),
+)
+
+
+def _floor(module: str) -> int:
+    best, floor = -1, None
+    for i, prefixes in enumerate(FLOORS):
+        for p in prefixes:
+            if (module == p or module.startswith(p + ".")) and len(p) > best:
+                best, floor = len(p), i
+    assert floor is not None, f"{module} is on no floor: add it to FLOORS"
+    return floor
+
+
+def test_no_import_runs_up_the_floors():
+    up = []
+    for p in ROOT.rglob("*.py"):
+        name = _module_name(p)
+        for dep in sorted(_imports(p, name)):
+            if dep != "vacjax" and _floor(dep) > _floor(name):
+                up.append(f"{name} → {dep}")
+    assert not up, "imports up the floors: " + ", ".join(up)
