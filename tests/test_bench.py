@@ -267,3 +267,23 @@ def test_metrics_difference_is_the_worst_median_relative_gap():
     assert abs(bench.metrics_difference(a, b) - 0.1) < 1e-9  # median of 0, 0.1, 0.2
     c = {"x": a["x"], "y": np.array([1.0, 3.0, 1.0])}  # finite where the other is not
     assert bench.metrics_difference(a, c) == 1.0
+
+
+def test_performance_tables_are_rendered_from_bench_json(tmp_path, capsys):
+    from vacjax.bench import report
+
+    doc = {"model": "gen3_planar3", "steps": 1000, "date": "2026-12-22T01:00:00+00:00",
+           "device": "cpu:cpu", "cpu": "x86-64", "cpu_count": 2,
+           "versions": {"jax": "0.10.2", "jaxlib": "0.10.2", "mujoco": "4.1.0"},
+           "results": [{"batch": 64, "closed_loop_steps_per_s": 7.52e5, "compile_s": 5.5},
+                       {"batch": 4096, "closed_loop_steps_per_s": 2.79e6, "compile_s": 5.7}]}
+    f = tmp_path / "planar.json"
+    f.write_text(json.dumps(doc))
+    assert report.main([str(f)]) == 0
+    out = capsys.readouterr().out
+    assert "jax 0.10.2" in out and "--batch 64,4096 --steps 1000" in out
+    assert "| 4096 | 2.79M | 5.7 |" in out and "(a) mjx phys" not in out  # absent columns dropped
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    assert report.main([str(bad)]) == 2
+    assert "no 'results'" in capsys.readouterr().err
