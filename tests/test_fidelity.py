@@ -17,6 +17,7 @@ from vacjax.setup import assemble, config, randomize
 from vacjax.setup.scenarios import paper as paper_scenarios
 from vacjax.sim import metrics as met
 from vacjax.sim import rollout
+from vacjax.sim import step as step_lib
 
 P95_RTOL = 0.01  # the stated accuracy of vel_p95_abs (bins 0.9 % wide, interpolated)
 RHO_RTOL = 0.01  # Gelfand's formula at k = 1024 on well-conditioned 3×3 and 6×6 matrices
@@ -150,12 +151,14 @@ def test_loop_correction_solves_the_algebraic_loop():
     for n in (3, 6):
         A = rng.normal(size=(n, n)); Hh = A @ A.T + np.eye(n)
         C = rng.normal(size=(n, n)); B = np.linalg.inv(C @ C.T + np.eye(n))
-        Q = rng.uniform(0, 3, n); xdd1 = rng.normal(size=n); gain = 0.7
-        d = np.asarray(afc_loop.loop_correction(*(jnp.asarray(v, jnp.float32) for v in
-                                                  (Hh, Q, B, gain, xdd1))))
-        # δ = −gain Ĥ Q (ẍ₁ + B δ): the correction uses the acceleration it produces
-        np.testing.assert_allclose(d, -gain * Hh @ (Q * (xdd1 + B @ d)), atol=LOOP_ATOL * 10,
-                                   rtol=LOOP_ATOL * 10)
+        Q = rng.uniform(0, 3, n); xdd1 = rng.normal(size=n)
+        for c_alpha, g in ((0.7, 1.0), (0.7, 0.47), (0.7, 0.0)):
+            d = np.asarray(afc_loop.loop_correction(*(jnp.asarray(v, jnp.float32) for v in
+                                                      (Hh, Q, B, c_alpha, g, xdd1))))
+            # δ = −cα Ĥ Q (ẍ₁ + g B δ): the reading moves by cα per unit of the ẍ that the
+            # correction produces through the actuators' g (g = 0: a latency, no loop)
+            np.testing.assert_allclose(d, -c_alpha * Hh @ (Q * (xdd1 + g * B @ d)),
+                                       atol=LOOP_ATOL * 10, rtol=LOOP_ATOL * 10)
 
 
 def test_spectral_radius_matches_numpy():
@@ -284,3 +287,64 @@ def test_delayed_afc_diverges_above_predicted_q_crit_only():
     assert np.isfinite(q_crit) and 1.0 < q_crit < 3.0
     m = run(np.array([1 - QCRIT_BAND, 1 + QCRIT_BAND]) * q_crit)
     assert m["diverged"].tolist() == [0.0, 1.0], (q_crit, m["diverged"])
+
+
+# ---------------------------------------------------------------- exact loop with actuators --
+
+# u and its terms are float32 sums of O(10 N) products: ~10 ulp of the largest term.
+EXACT_LOOP_RTOL = 2e-5
+TORQUE_LAG_HZ = 100.0
+ACCEL_LAG_HZ = 200.0
+
+
+@pytest.fixture(scope="module")
+def exact_lagged_run():
+    """Fig. 13's unfiltered AFC (Q = 3) with the exact accelerometer behind a 200 Hz low-pass and
+    a 100 Hz torque lag, 0.3 s, noise-free; two instances: no torque latency and 1 ms. Returns
+    (records, step terms, lag poles) per step, float64."""
+    sc = dict(paper_scenarios.PAPER["paper-fig13"][1])
+    cfg = config.resolve({**paper_scenarios.idealised(sc), "sim.duration": 0.3,
+                          "plant.ft_noise_std": 0.0, "plant.acc_noise_std": 0.0,
+                          "sensor.accel_bandwidth_hz": ACCEL_LAG_HZ, "actuator.delay": 0.001,
+                          "actuator.bandwidth_hz": TORQUE_LAG_HZ})
+    assert cfg["sensor.accel"] == "exact" and cfg["controller.filter"] == "none"
+    setup, params, inst = assemble.from_config(cfg, record_every=0)
+    plant = rollout.plant_for(setup)
+    insts = jax.tree.map(lambda a: jnp.stack([a, a]), inst)
+    insts = insts.replace(fidelity=insts.fidelity.replace(
+        actuator_delay=jnp.asarray([0, 1], jnp.int32)))
+
+    def run(inst):
+        def body(state, _):
+            state, rec, terms = step_lib.step(setup, plant, params, inst, state)
+            return state, (rec, terms.td_hat)
+        _, out = jax.lax.scan(body, rollout.init_state(setup, plant, params, inst), None,
+                              length=int(round(0.3 / setup.dt)))
+        return out
+
+    rec, td_hat = jax.jit(jax.vmap(run))(insts)
+    as64 = lambda t: jax.tree.map(lambda a: np.asarray(a, np.float64), t)
+    poles = [float(np.exp(-2 * np.pi * f * setup.dt)) for f in (ACCEL_LAG_HZ, TORQUE_LAG_HZ)]
+    return as64(rec), as64(td_hat), as64(params), poles
+
+
+@pytest.mark.parametrize("lane, what", [(0, "torque lag"), (1, "torque lag and 1 ms latency")])
+def test_exact_loop_with_actuator_dynamics_matches_closed_form(exact_lagged_run, lane, what):
+    """Every step, with the actuators between u and ẍ: the reading is the accelerometer's lag of
+    this step's own ẍ, y_k = a y_{k−1} + (1 − a) ẍ_k, and u is eq. 30 / 52 evaluated on that
+    reading, u = Ĥ_w ẍ_s + Ŝ_w + Ĝ_w − f_h − K sat(σ/φ) − Ĥ_w Q (y_k − ẍ_s) (no filter)."""
+    rec, td_hat, p, (a_acc, _) = exact_lagged_run
+    r = {k: v[lane] for k, v in rec._asdict().items() if v is not None}
+    H, SG = td_hat.H_w[lane], td_hat.SG_w[lane]
+    assert not r["diverged"].any()
+    assert np.abs(r["tau"]).max() < np.abs(p.torque_limit).min()  # saturation ignored by δ
+    y, xdd = r["xdd_meas"], r["xdd"]
+    scale = np.abs(xdd).max()
+    np.testing.assert_allclose(y[0], (1 - a_acc) * xdd[0], atol=EXACT_LOOP_RTOL * scale)
+    np.testing.assert_allclose(y[1:], a_acc * y[:-1] + (1 - a_acc) * xdd[1:],
+                               atol=EXACT_LOOP_RTOL * scale, err_msg=what)
+    s = np.clip(r["sigma"] / r["phi"], -1.0, 1.0)
+    afc = -np.einsum("kij,kj->ki", H, p.Q * (y - r["xdd_s"]))
+    u = np.einsum("kij,kj->ki", H, r["xdd_s"]) + SG - r["f_meas"] - r["K"] * s + afc
+    np.testing.assert_allclose(r["u"], u, atol=EXACT_LOOP_RTOL * np.abs(u).max(), err_msg=what)
+    assert np.abs(afc).max() > 100 * EXACT_LOOP_RTOL * np.abs(u).max()  # the loop is active

@@ -15,8 +15,12 @@ the correction δ to u solves one n×n system
 
     (I + c α g Ĥ_w Q B) δ = −c α Ĥ_w Q ẍ₁,      B = J (H + ΔtD)⁻¹ Jᵀ,
 
-exactly (torque saturation, applied after, is the one non-linearity it ignores). The PSMF's slew
-limit is not affine, so ``exact`` with a PSMF filter is refused at configuration time.
+exactly (torque saturation, applied after, is the one non-linearity it ignores): the reading
+moves by c α per unit ẍ on the right, while ẍ moves by g B per unit δ only on the left. With a
+torque latency of a step or more (g = 0) this step's ẍ comes from an earlier command and does
+not depend on δ, so the reading is known before u is, and δ = −c α Ĥ_w Q ẍ₁ is the exact
+feedback, not a loop — the combination is solved, not refused. The PSMF's slew limit is not
+affine, so ``exact`` with a PSMF filter is refused at configuration time.
 """
 
 from __future__ import annotations
@@ -43,13 +47,14 @@ def task_compliance(H_eff: jax.Array, J: jax.Array) -> jax.Array:
     return mm(J, linalg.spd_solve(H_eff, J.T))
 
 
-def loop_correction(H_w_hat: jax.Array, Q: jax.Array, B: jax.Array, gain: jax.Array,
-                    xdd_1: jax.Array) -> jax.Array:
-    """δ (n,) N, N·m of (I + gain Ĥ_w Q B) δ = −gain Ĥ_w Q ẍ₁ (gain = c α g)."""
+def loop_correction(H_w_hat: jax.Array, Q: jax.Array, B: jax.Array, reading_gain: jax.Array,
+                    plant_gain: jax.Array, xdd_1: jax.Array) -> jax.Array:
+    """δ (n,) N, N·m of (I + c α g Ĥ_w Q B) δ = −c α Ĥ_w Q ẍ₁: ``reading_gain`` = c α (the
+    filtered reading per unit ẍ), ``plant_gain`` = g (the applied torque per unit command)."""
     HQ = H_w_hat * Q[None, :]
     n = B.shape[0]
-    A = jnp.eye(n, dtype=B.dtype) + gain * mm(HQ, B)
-    return linalg.solve(A, -gain * mm(HQ, xdd_1))
+    A = jnp.eye(n, dtype=B.dtype) + (reading_gain * plant_gain) * mm(HQ, B)
+    return linalg.solve(A, -reading_gain * mm(HQ, xdd_1))
 
 
 def spectral_radius(M: jax.Array, squarings: int = 10) -> jax.Array:

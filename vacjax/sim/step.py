@@ -277,7 +277,9 @@ def _accelerate(m: Model, d: Data, tau: jax.Array) -> jax.Array:
 def _close_accel_loop(m: Model, d: Data, before: Any) -> Data:
     """``sensor.accel = exact``: the reading is α ẍ + β (β = meas.xdd_meas, the lag's memory
     plus noise); with AFC the correction δ of :func:`vacjax.control.afc_loop.loop_correction`
-    makes u_afc = −Ĥ_w Q (F(α ẍ + β) − F(ẍ_s)) hold with this step's own ẍ (eq. 52).
+    makes u_afc = −Ĥ_w Q (F(α ẍ + β) − F(ẍ_s)) hold with this step's own ẍ (eq. 52): the reading
+    moves by c α per unit ẍ, the plant by the actuators' feedthrough g per unit δ (g = 0 with a
+    torque latency: ẍ is then an earlier command's, and δ the plain feedback of its reading).
     ``before``: the sensor and actuator state before :func:`act` ran the actuators."""
     setup, params, dt = m.setup, m.params, m.setup.dt
     models, draw = setup.fidelity, m.inst.fidelity
@@ -294,7 +296,7 @@ def _close_accel_loop(m: Model, d: Data, before: Any) -> Data:
         xdd_1 = mm(kin.J, d.qacc) + kin.Jdot_qdot
         c = afc_loop.filter_feedthrough(kind, params.filter_fc, dt)
         delta = afc_loop.loop_correction(d.td_hat.H_w, params.Q,
-                                         afc_loop.task_compliance(H_eff, kin.J), c * alpha * g,
+                                         afc_loop.task_compliance(H_eff, kin.J), c * alpha, g,
                                          xdd_1)
         d = _command(m, d._replace(u=u + delta))
         tau, sensors = actuator.apply(models, draw, before, d.tau, d.first, d.state.k, dt)
