@@ -348,3 +348,23 @@ def test_exact_loop_with_actuator_dynamics_matches_closed_form(exact_lagged_run,
     u = np.einsum("kij,kj->ki", H, r["xdd_s"]) + SG - r["f_meas"] - r["K"] * s + afc
     np.testing.assert_allclose(r["u"], u, atol=EXACT_LOOP_RTOL * np.abs(u).max(), err_msg=what)
     assert np.abs(afc).max() > 100 * EXACT_LOOP_RTOL * np.abs(u).max()  # the loop is active
+
+
+# ---------------------------------------------------------------- afc_q_margin on failure ---
+
+
+def test_afc_q_margin_is_kept_on_the_run_that_diverged():
+    """Unfiltered delayed AFC at Q = 10 (far above Q_crit ≈ 2) without torque limits runs away
+    within 0.3 s: the run is flagged, its other metrics are NaN, and afc_q_margin keeps the
+    margin of the path up to the divergence — below 1, the number that explains it."""
+    sc = dict(paper_scenarios.PAPER["paper-fig13"][1])
+    cfg = config.resolve({**paper_scenarios.idealised(sc), "sensor.accel": "delayed",
+                          "sim.duration": 0.3, "metrics.transient": 0.0, "controller.Q": 10.0,
+                          "plant.torque_limit_scale": 0.0})
+    setup, params, inst = assemble.from_config(cfg, record_every=0)
+    m, _ = rollout.rollout(setup, params, inst)
+    m = {k: float(np.asarray(v)) for k, v in m.items() if k in met.METRIC_NAMES}
+    assert m["diverged"] == 1.0 and np.isnan(m["vel_rmse"])
+    assert np.isfinite(m["afc_q_margin"]) and 0.0 < m["afc_q_margin"] < 1.0, m["afc_q_margin"]
+    acc = met.init(3, 2, jnp.float32, n_joints=3)._replace(q_margin=jnp.float32(0.4))
+    assert float(met.finalize(acc, jnp.asarray(True), 1e-3)["afc_q_margin"]) == pytest.approx(0.4)

@@ -36,7 +36,8 @@ velocity and position errors use the translational axes, as a Euclidean norm):
   delayed and fed back (NaN otherwise): the unfiltered delayed loop ẍ_k ≈ … − H_w⁻¹Ĥ_w Q ẍ_{k−d}
   is stable iff it is > 1, so Q·afc_q_margin is the largest stable uniform Q along the path.
   Sampled every ``MARGIN_EVERY`` steps (10 ms: H_w changes with the posture, slowly): every
-  step it cost the closed loop 29 % of its speed.
+  step it cost the closed loop 29 % of its speed. Kept on a diverged instance (the minimum up
+  to the divergence, :data:`EXPLAINING_FIELDS`): it is the number that explains the failure.
 * ``overspeed_max`` — max_i (|ẋ_i| − ẋ_max,i)⁺ (m/s); ``passivity_violations`` — steps where
   ½K̇x̃² > μDx̃̇² on some axis (beyond a float tolerance); ``torque_peak`` — max |τ_cmd| (N·m);
   ``saturation_frac`` — fraction of steps with some joint at its torque limit;
@@ -50,9 +51,9 @@ velocity and position errors use the translational axes, as a Euclidean norm):
 Failure is a result. The state of a diverged instance freezes and its sums stop, so its
 accumulated metrics would describe only the stretch before the blow-up (an early divergence
 would score a perfect 0). :func:`finalize` therefore returns NaN for every metric of a diverged
-instance except ``diverged``, ``diverge_time`` and ``limit_cycle``, and every statistic over
-instances (:func:`failure_value`, used by ``report``, ``heatmap``, ``paper`` and ``tune``) counts a
-non-finite value as the metric's *worst* possible value: +inf for the metrics where lower is
+instance except ``diverged``, ``diverge_time``, ``limit_cycle`` and ``afc_q_margin``, and
+every statistic over instances (:func:`failure_value`, used by ``report``, ``heatmap``,
+``paper`` and ``tune``) counts a non-finite value as the metric's *worst* possible value: +inf for the metrics where lower is
 better, −inf for those in :data:`HIGHER_IS_BETTER`. A mean over a cell with a diverged instance
 is therefore inf, a p95 is inf once more than 5 % diverged, and ``frac_gt:T`` counts it as
 exceeding T.
@@ -118,6 +119,10 @@ def applicable(human_or_surface: bool) -> tuple[str, ...]:
 
 # Metrics that describe the failure itself and stay defined for a diverged instance.
 FAILURE_FIELDS = frozenset({"diverged", "diverge_time", "limit_cycle"})
+# Metrics that explain a failure: kept on a diverged instance as accumulated up to the
+# divergence (afc_q_margin: the smallest margin of the path that diverged), NaN only where they
+# do not apply.
+EXPLAINING_FIELDS = frozenset({"afc_q_margin"})
 # Metrics that are NaN by definition where they do not apply (afc_q_margin without AFC on a
 # delayed accelerometer): a statistic skips their NaNs instead of reading them as failures.
 OPTIONAL_FIELDS = frozenset({"afc_q_margin"})
@@ -353,7 +358,8 @@ def update(acc: Accumulator, rec, terms: StepTerms, setup, plant, params) -> Acc
         def sampled(q):  # the step counter is shared by the batch, so this stays a branch
             M = linalg.spd_solve(terms.td_true.H_w, terms.td_hat.H_w * params.Q[None, :])
             margin = 1.0 / jnp.maximum(afc_loop.spectral_radius(M), 1e-30)
-            return jnp.where(active, jnp.minimum(q, margin), q)
+            # a non-finite margin (the step that blew up) never replaces the last finite one
+            return jnp.where(active & jnp.isfinite(margin), jnp.minimum(q, margin), q)
 
         return jax.lax.cond(terms.k % MARGIN_EVERY == 0, sampled, lambda q: q, acc.q_margin)
 
@@ -511,5 +517,5 @@ def finalize(acc: Accumulator, diverged: jax.Array, dt: float) -> dict[str, jax.
     }
     # What an instance accumulated before it diverged describes a run that did not finish:
     # reporting it (an early divergence scores vel_rmse ≈ 0) would count a failure as good.
-    return {k: v if k in FAILURE_FIELDS else jnp.where(diverged, nan, v)
-            for k, v in out.items()}
+    return {k: v if k in FAILURE_FIELDS or k in EXPLAINING_FIELDS
+            else jnp.where(diverged, nan, v) for k, v in out.items()}
