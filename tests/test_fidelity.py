@@ -368,3 +368,39 @@ def test_afc_q_margin_is_kept_on_the_run_that_diverged():
     assert np.isfinite(m["afc_q_margin"]) and 0.0 < m["afc_q_margin"] < 1.0, m["afc_q_margin"]
     acc = met.init(3, 2, jnp.float32, n_joints=3)._replace(q_margin=jnp.float32(0.4))
     assert float(met.finalize(acc, jnp.asarray(True), 1e-3)["afc_q_margin"]) == pytest.approx(0.4)
+
+
+# ---------------------------------------------------------------- friction in the gain ------
+
+TOLD_FRICTION = [0.75, 0.75, 0.4]  # N·m ≥ Coulomb + viscous·|q̇| of EXPERIMENT_LIKE up to 1 rad/s
+
+
+def test_told_friction_bound_lets_the_experiment_like_yaw_row_into_its_layer():
+    """Fig. 12, experiment-like (0.25 N·m Coulomb friction on the wrist, above the yaw gain):
+    told nothing, the yaw row stays out of its layer and friction_covered says the gain's ratio
+    does not cover friction; told a covering bound, K⁰ carries it and the yaw row enters."""
+    cfg = config.load("paper-fig12", overrides={"sim.duration": 0.3, "metrics.transient": 0.1})
+    assert cfg["plant.friction_coulomb"][2] > 0 and not cfg["controller.friction_bound"]
+    setup, params, inst = assemble.from_config(cfg, record_every=0)
+    assert params.friction_bound is None  # not told: the program without the bound
+    told = assemble.params_from_config(config.load("paper-fig12", overrides={
+        "controller.friction_bound": TOLD_FRICTION})).friction_bound
+    np.testing.assert_array_equal(told, np.float32(TOLD_FRICTION))
+    P = jax.tree.map(lambda a: jnp.broadcast_to(a, (2,) + jnp.shape(a)), params)
+    P = P.replace(friction_bound=jnp.stack([0.0 * told, told]))  # 0: unknown, as not told
+    m, _ = rollout.rollout(setup, P, inst, rollout.all_batched(P), None)
+    m = {k: np.asarray(v) for k, v in m.items()}
+    yaw = 2
+    assert m["diverged"].tolist() == [0.0, 0.0]
+    assert m["in_layer_rows"][1, yaw] > 0.5 > 0.1 > m["in_layer_rows"][0, yaw], m["in_layer_rows"]
+    assert m["friction_covered_rows"][:, yaw].tolist() == [0.0, 1.0]
+    assert m["friction_covered"].tolist() == [0.0, 1.0]
+    # told, the required gain includes the true friction, and the gain covers it
+    assert m["gain_conservatism_rows"][1, yaw] > 1.0
+
+
+def test_friction_bound_key_is_per_joint():
+    with pytest.raises(config.ConfigError, match="controller.friction_bound.*expected 3 values"):
+        config.load("paper-fig12", overrides={"controller.friction_bound": [0.5, 0.5]})
+    with pytest.raises(config.ConfigError, match="controller.friction_bound"):
+        config.load("paper-fig12", overrides={"controller.friction_bound": [0.5, -0.5, 0.1]})

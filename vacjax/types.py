@@ -131,6 +131,7 @@ class Params:
     st_k1: jax.Array  # k₁ = st_k1 √L (scalar)
     st_k2: jax.Array  # k₂ = st_k2 L (scalar)
     delta_H_rows: Any = None  # (n, n) bound on |ΔH_w,ij| of the rows bound (None: axis bound)
+    friction_bound: Any = None  # (nv,) N·m joint friction the controller is told (None: unknown)
     # codes of the law options (vacjax.control.options.NAMES: mode, surface, gain, bound,
     # switching, afc, filter), read only where the Setup traces an option; None: all static
     law_options: Any = None

@@ -144,13 +144,23 @@ def reachability_gain_rows(
     return mm(delta_H_rows, bound) + delta_S + delta_G + delta + eta
 
 
+def friction_bound_rows(T: jax.Array, bound: jax.Array) -> jax.Array:
+    """δ_F,i = Σ_j |T_ij| F_j (n,): a bound on row i of the task-space force T τ_f of a joint
+    friction with |τ_f,j| ≤ F_j (triangle inequality); T maps joint torques to the task
+    (:func:`vacjax.plant.dynamics.torque_to_task`, on the controller's model)."""
+    return mm(jnp.abs(T), bound)
+
+
 def sliding_gain(
     gain: str, bound: str, mode: str, params, *, xdd_s: jax.Array, xdot: jax.Array,
     x: jax.Array, f_h: jax.Array, ref: Reference, coupling: str = "axis",
+    friction: jax.Array | None = None,
 ) -> jax.Array:
     """K⁰ per axis: the constant ``controller.K`` or the reachability gain of eq. 31 on the
     chosen bound of |ẍ_s| (eq. 32), with the admittance's extreme D and K (eq. A7); per axis
-    (``coupling = axis``) or per row with the cross terms (``rows``)."""
+    (``coupling = axis``) or per row with the cross terms (``rows``). ``friction``: the bound
+    δ_F (n,) of the joint friction the controller is told (:func:`friction_bound_rows`), a
+    disturbance of the task dynamics like δ, added to K⁰; None: unknown, left out."""
     if gain == "constant":
         return params.K
     D_max = jnp.maximum(params.f_n / params.xdot_min, params.bound_f_max / params.xdot_max)
@@ -162,14 +172,16 @@ def sliding_gain(
     )
     s = params.delta_scale
     if coupling == "rows":
-        return reachability_gain_rows(
+        K0 = reachability_gain_rows(
             b, s * params.delta_H_rows, s * params.delta_S, s * params.delta_G, s * params.delta,
             params.eta,
         )
-    return reachability_gain(
-        b, s * params.delta_H, s * params.delta_S, s * params.delta_G, s * params.delta,
-        params.eta,
-    )
+    else:
+        K0 = reachability_gain(
+            b, s * params.delta_H, s * params.delta_S, s * params.delta_G, s * params.delta,
+            params.eta,
+        )
+    return K0 if friction is None else K0 + friction
 
 
 class Sliding(NamedTuple):
@@ -188,9 +200,11 @@ class Sliding(NamedTuple):
 def slide(
     setup, params, adm, *, x: jax.Array, xdot: jax.Array, f_meas: jax.Array, x_c: jax.Array,
     xdot_c: jax.Array, xdot_s: jax.Array, phi_state: jax.Array, first: jax.Array, dt: float,
+    friction: jax.Array | None = None,
 ) -> Sliding:
-    """The sliding stage (SPEC §4–5): ẍ_s, σ of the chosen surface, K⁰, the boundary layer
-    (constant φ, or φ̇ + λφ = K⁰ started at K⁰(0)/λ) and the switching function."""
+    """The sliding stage (SPEC §4–5): ẍ_s, σ of the chosen surface, K⁰ (with the told friction
+    bound ``friction``, see :func:`sliding_gain`), the boundary layer (constant φ, or
+    φ̇ + λφ = K⁰ started at K⁰(0)/λ) and the switching function."""
     xdd_s = equivalent_acceleration(x, xdot, f_meas, params.M, adm.D, adm.K_d, adm.ref)
     surf = options.choose(setup, params, "surface", lambda kind: surface(
         kind, x=x, xdot=xdot, x_c=x_c, xdot_c=xdot_c, xddot_c=adm.xdd_c,
@@ -198,7 +212,7 @@ def slide(
     ))
     K0 = options.choose(setup, params, ("gain", "bound", "mode"), lambda g, b, m: sliding_gain(
         g, b, m, params, xdd_s=xdd_s, xdot=xdot, x=x, f_h=f_meas, ref=adm.ref,
-        coupling=setup.bound_coupling,
+        coupling=setup.bound_coupling, friction=friction,
     ))
 
     def layer(kind):

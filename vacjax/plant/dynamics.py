@@ -496,6 +496,15 @@ def task_dynamics(
     return TaskDynamics(H_w=H_w, SG_w=SG_w)
 
 
+def torque_to_task(form: str, dyn: JointDynamics, J: jax.Array, k2: jax.Array,
+                   H_w: jax.Array) -> jax.Array:
+    """T (n, nv): the task-space force T τ that a joint torque τ adds to the handle's dynamics,
+    as :func:`task_dynamics` maps the bias (J#ᵀ; Λ J H⁻¹ in operational space)."""
+    if form == "inverse":
+        return dls_inverse(J, k2).T
+    return mm(H_w, linalg.spd_solve(dyn.H, J.T).T)
+
+
 def null_space_projector(dyn: JointDynamics, J: jax.Array, H_w: jax.Array) -> jax.Array:
     """Dynamically consistent null-space projector Nᵀ = I − Jᵀ J̄ᵀ, J̄ = H⁻¹ Jᵀ Λ (Khatib 1987):
     a torque Nᵀ τ₀ produces no task-space acceleration."""

@@ -196,6 +196,7 @@ def params_from_config(cfg: Config, *, host: bool = False) -> Params:
         st_k1=f("controller.st_k1"),
         st_k2=f("controller.st_k2"),
         delta_H_rows=_delta_H_rows(cfg),
+        friction_bound=_friction_bound(cfg),
         law_options=options.codes({n: cfg[k] for n, k in options.CONFIG_KEYS.items()}, _dtype()),
     )
     return params if host else jax.device_put(params)
@@ -214,6 +215,15 @@ def _delta_H_rows(cfg: Config):
     rows = cfg["controller.delta_H_rows"]
     m = np.reshape(rows, (n, n)) if rows else np.diag(cfg["controller.delta_H"])
     return _host(m, _dtype())
+
+
+def _friction_bound(cfg: Config):
+    """The joint friction bound the controller is told (nv,) N·m; None when unknown (empty or
+    all zero: the gain and its program stay those without it)."""
+    bound = cfg["controller.friction_bound"]
+    if not any(v > 0 for v in bound):
+        return None
+    return _host(bound, _dtype())
 
 
 def link_masses(cfg: Config) -> tuple[np.ndarray, np.ndarray]:

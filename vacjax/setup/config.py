@@ -256,6 +256,12 @@ SCHEMA: dict[str, Key] = {
         "str", "axis", "eq. 31 per axis (δ_H,i|ẍ_s,i|) or per row with every cross term "
         "(Σ_j δ_H,ij|ẍ_s,j|)", choices=BOUND_COUPLINGS,
     ),
+    "controller.friction_bound": Key(
+        "floats", (), "joint friction the controller is told, per joint, N·m: a bound on |τ_f,j|, "
+        "mapped to each task row (Σ_j |J#ᵀ_ij| F_j) and added to the reachability gain K⁰ "
+        "(eq. 31); empty or 0: unknown, left out of K⁰ and reported as not covered "
+        "(metric friction_covered)", min=0.0,
+    ),
     "controller.delta_H_rows": Key(
         "floats", (), "rows bound: |ΔH_w,ij| ≤ δ_H,ij, n×n row-major, kg, kg·m, kg·m² (empty: "
         "δ_H on the diagonal, 0 off it)", min=0.0,
@@ -320,6 +326,7 @@ UNITS: dict[str, str] = {
     "sensor.ft_delay": "s", "actuator.delay": "s", "actuator.bandwidth_hz": "Hz",
     "plant.friction_viscous": "N·m·s/rad", "plant.friction_coulomb": "N·m",
     "plant.friction_velocity": "rad/s", "controller.delta_H_rows": "kg",
+    "controller.friction_bound": "N·m",
 }
 SCHEMA = {k: dataclasses.replace(f, units=UNITS.get(k, "")) for k, f in SCHEMA.items()}
 
@@ -691,7 +698,7 @@ def _check_fidelity(v: dict[str, Any], spec: ModelSpec, nv: int) -> None:
                 f"sensor.ft_rate_hz = {rate!r}: expected a rate whose period is a whole number "
                 f"of steps of sim.dt = {dt!r} s (e.g. {1.0 / (dt * max(1, round(steps)))!r} Hz)"
             )
-    for key in ("plant.friction_viscous", "plant.friction_coulomb"):
+    for key in ("plant.friction_viscous", "plant.friction_coulomb", "controller.friction_bound"):
         if v[key] and len(v[key]) != nv:
             raise ConfigError(
                 f"{key} = {list(v[key])!r}: expected {nv} values, one per joint of "

@@ -27,11 +27,20 @@ velocity and position errors use the translational axes, as a Euclidean norm):
 * ``reachability_violation_frac`` — among steps that start outside the layer, the fraction where
   the *true-plant* V = ½σᵀH_wσ violates V̇ ≤ −Σ_i η_i|σ_i| (the per-axis η-reachability).
 * ``gain_conservatism`` — time mean of min_i K_i / K_required,i over **all** task rows (the
-  rotational ones included), with K_required,i = |(ΔH_w ẍ_s + ΔS_w + ΔG_w)_i| + η_i from the
-  true model (< 1: the gain was short of what reaching requires on some row).
+  rotational ones included), with K_required,i = |(ΔH_w ẍ_s + ΔS_w + ΔG_w + T τ_f)_i| + η_i
+  from the true model (< 1: the gain was short of what reaching requires on some row); the
+  joint friction's task force T τ_f is in it only on the rows where the controller is told a
+  friction bound (see ``friction_covered``).
 * ``in_layer_rows``, ``reachability_violation_rows``, ``gain_conservatism_rows`` — the same per
   task row, (n,): |σ_i| ≤ φ_i; among steps with row i outside its layer, the fraction where
   V_i = ½H_w,ii σ_i² violates V̇_i ≤ −η_i|σ_i|; the time mean of K_i / K_required,i.
+* ``friction_covered``, ``friction_covered_rows`` — fraction of steps on which the joint
+  friction bound the controller is told (``controller.friction_bound``, mapped to the task rows)
+  covers the true friction's task-space force on every row / on each row: 1 without plant
+  friction, 0 where the plant has friction the controller was not told of. Only on a row with
+  a told bound does the required gain of ``gain_conservatism`` include the true friction;
+  elsewhere it leaves friction out, and ``friction_covered`` < 1 says that its ratio does not
+  cover it.
 * ``afc_q_margin`` — min over time of 1/ρ(H_w⁻¹Ĥ_w Q) (true H_w) in runs whose accelerometer is
   delayed and fed back (NaN otherwise): the unfiltered delayed loop ẍ_k ≈ … − H_w⁻¹Ĥ_w Q ẍ_{k−d}
   is stable iff it is > 1, so Q·afc_q_margin is the largest stable uniform Q along the path.
@@ -103,11 +112,13 @@ METRIC_NAMES = (
     "diverge_time",
     "limit_cycle",
     "afc_q_margin",
+    "friction_covered",
 ) + interaction.METRIC_NAMES
 MARGIN_EVERY = 10  # steps between samples of afc_q_margin (ρ by ten matrix squarings)
 
 # Per-task-row metrics, each (n,) per instance (the axis "row" in stores).
-ROW_METRIC_NAMES = ("in_layer_rows", "reachability_violation_rows", "gain_conservatism_rows")
+ROW_METRIC_NAMES = ("in_layer_rows", "reachability_violation_rows", "gain_conservatism_rows",
+                    "friction_covered_rows")
 
 def applicable(human_or_surface: bool) -> tuple[str, ...]:
     """The metrics a run defines: the coupled-system ones only with the human or a surface
@@ -129,7 +140,7 @@ OPTIONAL_FIELDS = frozenset({"afc_q_margin"})
 
 # Metrics for which a larger value is better (a statistic counts a diverged instance as the
 # other end of the scale); every other metric is an error, a cost or a count of bad events.
-HIGHER_IS_BETTER = frozenset({"in_layer_frac", "gain_conservatism"})
+HIGHER_IS_BETTER = frozenset({"in_layer_frac", "gain_conservatism", "friction_covered"})
 
 # Limit-cycle detector (see the module docstring): a saturated, sign-alternating torque for
 # 0.2 s, with no gap of more than 20 ms between saturated samples or between sign reversals
@@ -161,9 +172,11 @@ UNITS = {
     "limit_cycle": "1",
     **interaction.UNITS,
     "afc_q_margin": "1",
+    "friction_covered": "1",
     "in_layer_rows": "1",
     "reachability_violation_rows": "1",
     "gain_conservatism_rows": "1",
+    "friction_covered_rows": "1",
 }
 
 
@@ -267,6 +280,8 @@ class Accumulator(NamedTuple):
     V_rows_prev: Any = None
     outside_rows_prev: Any = None
     q_margin: Any = None
+    covered: Any = None  # steps on which the told friction bound covered the true friction
+    covered_rows: Any = None  # (n,) the same per task row
 
 
 def init(n: int, n_translational: int, dtype, n_joints: int = 0,
@@ -288,6 +303,7 @@ def init(n: int, n_translational: int, dtype, n_joints: int = 0,
         in_layer_rows=zn, outside_rows=zn, violations_rows=zn, sum_conserv_rows=zn,
         V_rows_prev=zn, outside_rows_prev=jnp.zeros((n,), bool),
         q_margin=jnp.full((), jnp.inf, dtype),
+        covered=z, covered_rows=zn,
     )
 
 
@@ -306,6 +322,8 @@ class StepTerms(NamedTuple):
     diverged_prev: jax.Array
     x_target: Any = None  # (n,) the human's target (human profile only)
     contact: Any = None  # environment.Contact of the step
+    friction: Any = None  # (n,) the true joint friction's task-space force (plant friction only)
+    friction_bound: Any = None  # (n,) δ_F, the told friction bound per row (None: unknown)
 
 
 def update(acc: Accumulator, rec, terms: StepTerms, setup, plant, params) -> Accumulator:
@@ -344,7 +362,13 @@ def update(acc: Accumulator, rec, terms: StepTerms, setup, plant, params) -> Acc
     viol = acc.outside_prev & (Vdot > -R.add(R.entries(params.eta * jnp.abs(acc.sigma_prev))))
     dH = terms.td_hat.H_w - terms.td_true.H_w
     dSG = terms.td_hat.SG_w - terms.td_true.SG_w
-    K_req = jnp.abs(mm(dH, rec.xdd_s) + dSG) + params.eta
+    mismatch = mm(dH, rec.xdd_s) + dSG
+    if terms.friction is not None and terms.friction_bound is not None:
+        # the friction of the rows the controller was told of (a bound of 0: unknown, left out)
+        mismatch = mismatch + jnp.where(terms.friction_bound > 0, terms.friction, 0.0)
+    K_req = jnp.abs(mismatch) + params.eta
+    covered_rows = _friction_covered(terms)
+    covered = R.all_of(R.entries(covered_rows))
     ratio_rows = rec.K / jnp.maximum(K_req, 1e-9)
     ratio = R.minimum(R.entries(ratio_rows))
     in_rows = jnp.abs(sigma) <= rec.phi
@@ -420,7 +444,19 @@ def update(acc: Accumulator, rec, terms: StepTerms, setup, plant, params) -> Acc
         V_rows_prev=V_rows,
         outside_rows_prev=~in_rows,
         q_margin=q_margin,
+        covered=acc.covered + w * covered,
+        covered_rows=acc.covered_rows + w * covered_rows,
     )
+
+
+def _friction_covered(terms: StepTerms) -> jax.Array:
+    """(n,) bool: the told bound covers the true friction's task-space force on each row (every
+    row without plant friction; no row with friction the controller was not told of)."""
+    if terms.friction is None:
+        return jnp.ones(terms.xdd_r.shape, bool)
+    if terms.friction_bound is None:
+        return terms.friction == 0.0
+    return jnp.abs(terms.friction) <= terms.friction_bound
 
 
 def highpass_coefficients(f_c: float, dt: float) -> tuple[float, ...]:
@@ -514,6 +550,8 @@ def finalize(acc: Accumulator, diverged: jax.Array, dt: float) -> dict[str, jax.
             acc.outside_rows > 0, acc.violations_rows / jnp.maximum(acc.outside_rows, 1.0), 0.0
         ),
         "gain_conservatism_rows": per_row(acc.sum_conserv_rows, n),
+        "friction_covered": acc.covered / n,
+        "friction_covered_rows": per_row(acc.covered_rows, n),
     }
     # What an instance accumulated before it diverged describes a run that did not finish:
     # reporting it (an early divergence scores vel_rmse ≈ 0) would count a failure as good.

@@ -49,6 +49,8 @@ class Data(NamedTuple):
     td_true: Any = None
     td_hat: Any = None
     manipulability: Any = None
+    dls_k2: Any = None  # k² of the damped least-squares inverse
+    friction_bound: Any = None  # (n,) δ_F: the told joint friction bound on each task row
     # sense: the true wrench, the human's hand, the contact, the readings, the controller's F/T
     f_true: Any = None
     hand: Any = None
@@ -102,7 +104,7 @@ def plant_terms(m: Model, d: Data) -> Data:
     td_true = plant_lib.task_dynamics(form, dyn_true, kin.J, kin.Jdot_qdot, k2)
     td_hat = plant_lib.task_dynamics(form, dyn_hat, kin.J, kin.Jdot_qdot, k2)
     return d._replace(kin=kin, dyn_true=dyn_true, dyn_hat=dyn_hat, td_true=td_true,
-                      td_hat=td_hat, manipulability=w)
+                      td_hat=td_hat, manipulability=w, dls_k2=k2)
 
 
 def sense(m: Model, d: Data) -> Data:
@@ -139,14 +141,20 @@ def admit(m: Model, d: Data) -> Data:
 
 
 def slide(m: Model, d: Data) -> Data:
-    """The surface, the gain and the boundary layer (SPEC §4–5)."""
+    """The surface, the gain and the boundary layer (SPEC §4–5); a joint friction bound the
+    controller is told enters the gain through the model's torque-to-task map."""
     state = d.state
+    bound = None
+    if m.params.friction_bound is not None:
+        T_hat = plant_lib.torque_to_task(m.plant.spec.dynamics, d.dyn_hat, d.kin.J, d.dls_k2,
+                                         d.td_hat.H_w)
+        bound = sliding.friction_bound_rows(T_hat, m.params.friction_bound)
     sl = sliding.slide(
         m.setup, m.params, d.adm, x=d.kin.x, xdot=d.kin.xdot, f_meas=d.f_meas, x_c=state.x_c,
         xdot_c=state.xdot_c, xdot_s=state.xdot_s, phi_state=state.phi, first=d.first,
-        dt=m.setup.dt,
+        dt=m.setup.dt, friction=bound,
     )
-    return d._replace(sl=sl)
+    return d._replace(sl=sl, friction_bound=bound)
 
 
 def feed_back(m: Model, d: Data) -> Data:
@@ -243,10 +251,19 @@ def record(m: Model, d: Data) -> Record:
 def step_terms(m: Model, d: Data) -> StepTerms:
     """What the metrics read beside the record (:class:`vacjax.sim.metrics.StepTerms`)."""
     setup, state = m.setup, d.state
+    f_friction = None
+    if setup.fidelity.friction:  # the true friction's task-space force (explicit, at q̇)
+        draw = m.inst.fidelity
+        tau_f = friction.friction_torque(state.qvel, draw.friction_viscous,
+                                         draw.friction_coulomb, draw.friction_velocity)
+        T = plant_lib.torque_to_task(m.plant.spec.dynamics, d.dyn_true, d.kin.J, d.dls_k2,
+                                     d.td_true.H_w)
+        f_friction = mm(T, tau_f)
     return StepTerms(
         k=state.k, xdd_r=d.adm.ref.xddot, td_true=d.td_true, td_hat=d.td_hat,
         margin=d.adm.margin, K_d_prev=state.K_d, bad=d.bad, diverged_prev=state.diverged,
         x_target=state.x0 + m.inst.human.target if setup.human else None, contact=d.touch,
+        friction=f_friction, friction_bound=d.friction_bound,
     )
 
 

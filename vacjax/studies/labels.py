@@ -112,6 +112,11 @@ METRICS: dict[str, Label] = {
     "afc_q_margin": Label("AFC stability margin", "1", short="AFC margin",
                           doc="min over time of 1/(Q·ρ(H_w⁻¹Ĥ_w)) with a delayed accelerometer: "
                               "> 1 is stable (NaN without delayed-sensor AFC)"),
+    "friction_covered": Label("friction covered", "1", **_PCT, short="friction cov.",
+                              doc="fraction of steps on which the told friction bound "
+                                  "(controller.friction_bound) covers the true joint friction on "
+                                  "every task row; 0 where friction is not told: then "
+                                  "gain_conservatism leaves it out"),
     "in_layer_rows": Label("time in the layer, per row", "1", **_PCT, short="in layer/row",
                            doc="fraction of samples with |σ_i| ≤ φ_i, per task row"),
     "reachability_violation_rows": Label(
@@ -119,6 +124,10 @@ METRICS: dict[str, Label] = {
         doc="per task row, of the samples outside the layer, the fraction violating reaching"),
     "gain_conservatism_rows": Label("gain conservatism, per row", "1", short="conserv./row",
                                     doc="time mean of K_i / K_required,i per task row"),
+    "friction_covered_rows": Label("friction covered, per row", "1", **_PCT,
+                                   short="friction cov./row",
+                                   doc="per task row, fraction of steps on which the told "
+                                       "friction bound covers the true friction"),
     "coupled_oscillation": Label("coupled oscillation index", "1", short="osc. index",
                                  doc="peak windowed share of the measured force's power above "
                                      "metrics.osc_cutoff (vacjax.sim.interaction)"),
