@@ -14,6 +14,7 @@ import jax
 import numpy as np
 
 from vacjax import cf, compile_progress, outputs, provenance
+from vacjax.plant import own
 from vacjax.setup import assemble
 from vacjax.setup import config as config_lib
 from vacjax.sim import metrics as met
@@ -81,6 +82,8 @@ def summary_dict(cfg: config_lib.Config, metrics: dict[str, float]) -> dict[str,
         "units": met.UNITS,
         "config": cfg.to_dict(),
         "seed": cfg.seed,
+        "files": own.input_files(cfg.spec, cfg["force.file"] if cfg["force.profile"] == "file"
+                                 else ""),
         **provenance.provenance(),
     }
 
@@ -97,7 +100,7 @@ def trajectory_dataset(cfg: config_lib.Config, traj: dict[str, np.ndarray], metr
             data_vars[name] = (dims, traj[key], {**attrs, "long_name": desc})
     from vacjax.plant.models import load_mj_model
 
-    mj = load_mj_model(spec.name)
+    mj = load_mj_model(spec)  # the resolved spec: a user's file, never a shipped name
     joints = [mj.joint(j).name for j in range(mj.njnt)]
     prov = provenance.provenance()
     attrs = {

@@ -16,12 +16,13 @@ a joint) and ``payload`` (kg, a point mass welded at the site).
 from __future__ import annotations
 
 import functools
+import hashlib
 import pathlib
 
 import mujoco
 import numpy as np
 
-from vacjax.plant.models import ModelSpec, compile_model, is_path  # noqa: F401 (re-exported)
+from vacjax.plant.models import ModelSpec, compile_model, is_path, model_path  # noqa: F401
 from vacjax.errors import ConfigError
 
 TASKS = ("planar", "spatial")
@@ -104,3 +105,26 @@ def resolve_spec(
         links=tuple(links),
         payload=float(payload),
     )
+
+
+def _digest(path: pathlib.Path) -> str:
+    """sha256 of a file, or of a folder's files (a ROS 2 bag) in name order."""
+    h = hashlib.sha256()
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    for f in files:
+        if path.is_dir():
+            h.update(str(f.relative_to(path)).encode() + b"\0")
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def input_files(spec: ModelSpec, force_file: str = "") -> dict:
+    """What a result was computed from besides the config: the model file (a user's, or the
+    shipped MJCF) and a recorded force file, each with its resolved path and sha256 (None for a
+    built-in force profile)."""
+    model = pathlib.Path(spec.source) if spec.source else model_path(spec.name)
+    out = {"model": {"path": str(model.resolve()), "sha256": _digest(model)}, "force": None}
+    if force_file:
+        f = pathlib.Path(force_file).expanduser().resolve()
+        out["force"] = {"path": str(f), "sha256": _digest(f) if f.exists() else None}
+    return out

@@ -16,7 +16,9 @@ from .plan import Plan
 # mix differently computed chunks. The rest of the fingerprint is recorded for provenance.
 FINGERPRINT_KEYS = ("spec", "config", "vacjax_source", "jax", "jaxlib", "mujoco",
                     "mujoco-mjx", "device", "cpu", "x64", "dynamics", "chunk", "width", "lanes",
-                    "xla_flags", "devices")
+                    "xla_flags", "devices", "files")
+# Keys that enter the id only when present (a store from before they existed keeps its id).
+OPTIONAL_KEYS = ("files",)
 
 
 def fingerprint(plan: Plan) -> dict:
@@ -28,12 +30,21 @@ def fingerprint(plan: Plan) -> dict:
 
     from vacjax import provenance
     from vacjax.plant import dynamics as plant_lib
+    from vacjax.plant import own
 
     v = provenance.versions()
     dev = jax.local_devices()[0]
     configs = json.dumps([c.raw for c in plan.configs], sort_keys=True, default=str)
-    paths = sorted({f"{s.model}:{'mjx' if plant_lib.load_plant(s.model).chain is None else 'chain'}"
-                    for s in plan.setups})
+    # by the resolved spec, never by name: a user's arm is a file (its name is only the stem)
+    paths = sorted({
+        f"{s.model}:{'mjx' if plant_lib.load_plant(s.model_spec or s.model).chain is None else 'chain'}"
+        for s in plan.setups})
+    files = {}
+    for c in plan.configs:
+        rec = own.input_files(c.spec, c["force.file"] if c["force.profile"] == "file" else "")
+        for kind, f in rec.items():
+            if f is not None and (c.spec.source or kind != "model"):
+                files[f"{kind}:{f['path']}"] = f["sha256"]
     return {
         "spec": plan.spec.spec_hash(),
         "config": hashlib.sha256(configs.encode()).hexdigest()[:16],
@@ -55,9 +66,13 @@ def fingerprint(plan: Plan) -> dict:
         # how many devices share each call: a 7-DoF chattering cell's last bit follows it, and
         # JAX_NUM_CPU_DEVICES sets it without showing in XLA_FLAGS
         "devices": plan.n_devices,
+        # a user's arm file and a recorded force file by content: an edited file is another
+        # store (absent for shipped models and built-in profiles, so their ids are unchanged)
+        **({"files": dict(sorted(files.items()))} if files else {}),
     }
 
 
 def fingerprint_id(fp: Mapping[str, Any]) -> str:
-    text = json.dumps({k: fp.get(k) for k in FINGERPRINT_KEYS}, sort_keys=True, default=str)
+    text = json.dumps({k: fp.get(k) for k in FINGERPRINT_KEYS
+                       if k not in OPTIONAL_KEYS or fp.get(k)}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
