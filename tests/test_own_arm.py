@@ -127,7 +127,7 @@ def test_planar_task_from_parallel_axes(tmp_path):
     "text, extra, needle",
     [
         (None, {}, "file not found"),
-        ("<mujoco><worldbody><body>", {}, "does not compile"),
+        ("<mujoco><worldbody><body>", {}, "does not parse"),
         (PLANAR, {"model.site": "tip"}, "no site or body of that name"),
         (NON_PARALLEL, {"model.task": "planar"}, "not parallel"),
         (PLANAR, {"model.task": "spatial"}, "a 6-D task needs"),

@@ -21,7 +21,7 @@ from typing import Any, Mapping
 
 from vacjax.plant import models as _models
 from vacjax.plant.models import MODEL_SPECS, ModelSpec
-from vacjax.setup.scenarios import scenario_overrides
+from vacjax.setup.scenarios import SCENARIOS, scenario_overrides
 from vacjax.setup import schema
 from vacjax.setup.schema import ConfigError, Field
 
@@ -338,6 +338,8 @@ class Config:
     scenario: str | None = None
     # The model facts the config implies, resolved once by resolve() and carried forward.
     facts: "_models.ModelFacts | None" = dataclasses.field(default=None, compare=False)
+    # A user's arm: what loading it did and what was fitted to it (plant/own.py: fit_config).
+    arm: "Mapping[str, Any] | None" = dataclasses.field(default=None, compare=False)
 
     def __getitem__(self, key: str) -> Any:
         try:
@@ -469,8 +471,14 @@ def resolve(flat: Mapping[str, Any], scenario: str | None = None) -> Config:
                 out[key] = tuple(rot_value if r else scalar for r in spec.rotational)
 
     facts = _models.facts(spec)
+    arm = None
+    if spec.source:  # a user's arm: fit what a scenario wrote for a shipped one (plant/own.py)
+        from vacjax.plant import own
+
+        scen = scenario_overrides(scenario) if scenario in SCENARIOS else {}
+        arm = own.fit_config(out, flat, scen, spec, facts)
     _check_cross(out, spec, facts)
-    return Config(values=out, scenario=scenario, facts=facts)
+    return Config(values=out, scenario=scenario, facts=facts, arm=arm)
 
 
 def _resolve_model(merged: Mapping[str, Any]) -> tuple[ModelSpec, dict[str, Any]]:
