@@ -27,7 +27,10 @@ def test_export_loads_with_expected_keys(tmp_path):
     cfg = vacjax.load_config("paper-fig8-leading", overrides={"sim.mode": "following"})
     cart = ("x", "y", "z", "rx", "ry", "rz")
     assert adm["selected_axes"] == [a in cfg.spec.axes for a in cart]
-    assert p["joints"] == ["joint_1", "joint_4", "joint_6"]
+    # the planar model is the real Gen3 with joints held: exported for all seven, base above
+    # joint 1
+    assert p["joints"] == [f"joint_{i}" for i in range(1, 8)]
+    assert p["kinematics"]["base"] == "base_link"
     for i, a in enumerate(cfg.spec.axes):
         j = cart.index(a)
         M, K = cfg["admittance.M"][i], cfg["admittance.K_c"][i]

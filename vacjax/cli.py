@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     "vacjax.docs",
     "vacjax.studies.compare",
     "vacjax.export_ros2",
+    "vacjax.arm",
 )
 
 

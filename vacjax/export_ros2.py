@@ -36,10 +36,30 @@ UNMAPPED = (
 )
 
 
+# The shipped planar abstractions: gen3_planar3 is the real Gen3 with joints 2, 3, 5, 7 held at
+# the planar posture (scenarios/spatial.py: planar_posture), so a controller on the real arm
+# drives all seven joints with the planar task's axes selected; planar2 is no real arm.
+FULL_ARM = {"gen3_planar3": "gen3"}
+G = 9.81  # m/s², the tool's weight
+
+
+def _base_link(mj) -> str:
+    """The body the first joint hangs from: the KDL chain's base must lie above joint 1. The
+    shipped MJCF hang joint 1 from the world, which Kinova's description calls base_link."""
+    parent = int(mj.body_parentid[mj.jnt_bodyid[0]])
+    return mj.body(parent).name if parent else "base_link"
+
+
 def to_ros2_params(cfg: config_lib.Config, controller: str = "admittance_controller") -> dict:
     """The ``{controller: {"ros__parameters": …}}`` mapping of a config (see module docstring)."""
     spec = cfg.spec
-    mj = models.load_mj_model(spec)
+    if not spec.source and spec.name == "planar2":
+        raise config_lib.ConfigError(
+            "sim.model = 'planar2': a 2-link textbook arm with no real counterpart; expected "
+            "gen3, gen3_planar3 (exported as the full Gen3) or a user's arm file")
+    arm = models.MODEL_SPECS[FULL_ARM[spec.name]] if spec.name in FULL_ARM and not spec.source \
+        else spec
+    mj = models.load_mj_model(arm)
     index = {a: i for i, a in enumerate(spec.axes)}
     following = cfg["sim.mode"] == "following"
     mass, stiffness, zeta, selected, d0 = [], [], [], [], []
@@ -55,9 +75,12 @@ def to_ros2_params(cfg: config_lib.Config, controller: str = "admittance_control
         selected.append(True)
         mass.append(M), stiffness.append(K), d0.append(D0)
         zeta.append(D0 / (2.0 * math.sqrt(M * K)) if K > 0 else 1.0)
-    site_body = mj.body(int(mj.site_bodyid[mj.site(spec.site).id])).name
-    base = mj.body(1).name if mj.nbody > 1 else "world"
+    sid = mj.site(arm.site).id
+    site_body = mj.body(int(mj.site_bodyid[sid])).name
+    base = (models.load_report(spec.source, spec.site, spec.payload).base_link if spec.source
+            else _base_link(mj))
     joints = [mj.joint(j).name or f"joint_{j + 1}" for j in range(mj.njnt)]
+    payload = float(cfg["model.payload"]) if spec.source else 0.0
     params = {
         "joints": joints,
         "command_interfaces": ["position"],
@@ -68,13 +91,17 @@ def to_ros2_params(cfg: config_lib.Config, controller: str = "admittance_control
             "plugin_package": "kinematics_interface",
             "base": base,
             "tip": site_body,
-            "alpha": 0.0005,
+            # DLS damping of the Jacobian inverse: vacjax's k at zero manipulability
+            "alpha": float(cfg["plant.dls_damping"]),
         },
-        "ft_sensor": {"name": "ft_sensor", "frame": {"id": site_body}, "filter_coefficient": 0.005},
+        "ft_sensor": {"name": "ft_sensor", "frame": {"id": site_body},
+                      "filter_coefficient": float(cfg["controller.ft_filter_coefficient"])},
         "control": {"frame": {"id": base}},
         "fixed_world_frame": {"frame": {"id": base}},
-        "gravity_compensation": {"frame": {"id": site_body}, "CoG": {"pos": [0.0, 0.0, 0.0],
-                                                                    "force": 0.0}},
+        # the tool below the sensor: vacjax's payload at the site (in the site body's frame)
+        "gravity_compensation": {"frame": {"id": site_body}, "CoG": {
+            "pos": [float(x) for x in (mj.site_pos[sid] if payload else (0.0, 0.0, 0.0))],
+            "force": payload * G}},
         "admittance": {
             "selected_axes": selected,
             "mass": mass,
@@ -90,11 +117,17 @@ def dumps(cfg: config_lib.Config, controller: str = "admittance_controller") -> 
     """The YAML text: a header naming the source and what has no counterpart, then the params."""
     tree = to_ros2_params(cfg, controller)
     d0 = tree.pop("_vacjax_damping_at_rest")
+    full = FULL_ARM.get(cfg.spec.name) if not cfg.spec.source else None
     head = [
         f"# ros2_control {controller} parameters exported by vacjax from scenario "
         f"{cfg.scenario!r}, model {cfg['sim.model']!r} ({cfg['sim.mode']}).",
         "# Axes x y z rx ry rz; units N*s^2/m (kg) | kg*m^2, N/m | N*m/rad.",
         f"# vacjax damping at rest D0 = f_n/xdot_min per axis: {[round(v, 6) for v in d0]}",
+        *([f"# {cfg.spec.name} is {full} with the other joints held at the planar posture: "
+           f"exported for the full {full} (its joints, base and tip), the planar axes "
+           f"selected"] if full else []),
+        "# WARNING: in human-leading mode ros2's damping D = 2*zeta*sqrt(M*K) is 0 (K = 0): "
+        "set a stiffness or expect an undamped admittance",
         "# No counterpart in admittance_controller:",
         *[f"#  - {line}" for line in UNMAPPED],
     ]
@@ -116,6 +149,10 @@ def register(sub) -> None:
 def main(args) -> int:
     cfg = config_lib.load(args.scenario, tuple(args.config), tuple(args.set))
     text = dumps(cfg, args.controller)
+    if cfg["sim.mode"] == "leading":
+        print("vacjax export-ros2: warning: human-leading: ros2's admittance damping "
+              "D = 2*zeta*sqrt(M*K) is 0 at stiffness 0 (vacjax's damping at rest is in the "
+              "header)", file=sys.stderr)
     if args.out == "-":
         sys.stdout.write(text)
     else:

@@ -82,6 +82,7 @@ def summary_dict(cfg: config_lib.Config, metrics: dict[str, float]) -> dict[str,
         "units": met.UNITS,
         "config": cfg.to_dict(),
         "seed": cfg.seed,
+        **({"arm": cfg.arm} if cfg.arm else {}),  # what loading and fitting the arm chose
         "files": own.input_files(cfg.spec, cfg["force.file"] if cfg["force.profile"] == "file"
                                  else ""),
         **provenance.provenance(),

@@ -288,9 +288,11 @@ def _load(source: str, site: str, payload: float) -> tuple[mujoco.MjModel, LoadR
         site_body = mujoco.mj_name2id(mj0, mujoco.mjtObj.mjOBJ_BODY, site)
         if site_body < 0:
             sites = [mj0.site(i).name for i in range(mj0.nsite) if mj0.site(i).name]
+            bodies = [mj0.body(i).name for i in range(1, mj0.nbody) if mj0.body(i).name]
             raise ConfigError(
                 f"model.site = {site!r}: no site or body of that name in {source!r} "
-                f"(sites: {', '.join(sites) if sites else 'none'})")
+                f"(sites: {', '.join(sites) if sites else 'none'}; bodies: "
+                f"{', '.join(bodies[-4:])}{' …' if len(bodies) > 4 else ''})")
     path_bodies = []  # world → site body
     b = site_body
     while b != 0:
