@@ -77,10 +77,11 @@ def test_planar_arm_simulate_every_output(arms, tmp_path, capsys):
     import xarray as xr
 
     out = tmp_path / "sim"
-    assert cli.main(["--no-cache", "simulate", *_sets(arms["planar"], SHORT + [
+    # the persistent compilation cache as the CLI uses it: the program depends on the file's
+    # contents, not its path, so a warm cache skips the ~35 s compile
+    assert cli.main(["simulate", *_sets(arms["planar"], SHORT + [
         "plant.mass_error_scale=0", "plant.friction_viscous=[]"]),
         "--out", str(out)]) == 0
-    assert "home" in capsys.readouterr().err  # the posture came from the file's keyframe
     summary = json.loads((out / "summary.json").read_text())
     m = summary["metrics"]
     assert all(m[k] is not None for k in ("vel_rmse", "vel_max_abs", "chatter_tv"))
@@ -92,6 +93,7 @@ def test_planar_arm_simulate_every_output(arms, tmp_path, capsys):
     assert list(ds.joint.values) == ["j1", "j2", "j3"]  # the file's names, not a shipped arm's
     assert np.isfinite(ds["xdot"].values).all()
     assert (out / "figure.png").stat().st_size > 1000
+    np.testing.assert_allclose(ds["q"].values[0], [0.0, 1.6, 0.8], atol=1e-3)  # home keyframe
 
 
 SWEEP = """[sweep]
@@ -104,6 +106,7 @@ sim.duration = 0.3
 metrics.transient = 0.05
 [axes]
 "plant.mass_error_scale" = [0.0, 1.0]
+"controller.delta_scale" = [0.5, 1.0]
 """
 
 
@@ -111,21 +114,21 @@ def test_planar_arm_sweep_report_heatmap_verify(arms, tmp_path, capsys):
     spec = tmp_path / "arm.toml"
     spec.write_text(SWEEP)
     store = tmp_path / "arm.zarr"
-    assert cli.main(["--no-cache", "sweep", str(spec), *_sets(arms["planar"]),
+    assert cli.main(["sweep", str(spec), *_sets(arms["planar"]),
                      "--out", str(store), "--no-progress"]) == 0
     from vacjax.studies import sweep
 
     ds = sweep.open_store(store)
     assert np.isfinite(ds["vel_rmse"].values).all()
-    fp = json.loads(ds.attrs["fingerprint"]) if isinstance(ds.attrs.get("fingerprint"), str) \
-        else ds.attrs.get("fingerprint")
-    if fp is not None:
-        assert any(str(arms["planar"][0]) in k for k in fp["files"])
+    fp = json.loads(ds.attrs["fingerprint"])
+    assert fp["dynamics"] == [f"{arms['planar'][0]}:chain"]
+    assert list(fp["files"]) == [f"model:{arms['planar'][0]}"]  # with its sha256
     assert cli.main(["--no-cache", "report", str(store), "--metrics", "vel_rmse"]) == 0
     png = tmp_path / "h.png"
     assert cli.main(["--no-cache", "heatmap", str(store), "--x", "plant.mass_error_scale",
-                     "--y", "plant.mass_error_scale", "--metric", "vel_rmse",
-                     "--out", str(png)]) in (0, 2)
+                     "--y", "controller.delta_scale", "--metric", "vel_rmse",
+                     "--out", str(png)]) == 0
+    assert png.stat().st_size > 1000
     assert cli.main(["--no-cache", "verify", str(store)]) == 0
 
 
