@@ -172,3 +172,52 @@ def test_urdf_through_mujocos_compiler():
         np.testing.assert_allclose(dyn.H, H, atol=TOL_MASS_MATRIX * np.abs(H).max())
         np.testing.assert_allclose(dyn.bias, d.qfrc_bias, atol=TOL_BIAS)
         np.testing.assert_allclose(kin.x, d.site_xpos[mj.site("tip").id][:2], atol=1e-12)
+
+
+# The shipped gen3 and the same Gen3 written in Menagerie's style from the reference parameters
+# (tests/models/gen3_menagerie_style.xml: servos, absent meshes, the FT-300 and handle lumped as
+# a 0.57 kg payload at the handle's site) under one scenario, one posture and one set of bounds.
+SAME_ARM = ["--scenario", "gen3-spatial-leading", "--set", "sim.duration=1.5",
+            "--set", "sim.q0=[-0.1802,0.7932,0.0253,0.7952,-0.0113,1.5123,1.4084]",
+            *[x for k, v in (("delta_H", 2.0), ("delta_H_rot", 0.01), ("delta_S", 1.0),
+                             ("delta_S_rot", 0.01), ("delta_G", 2.0), ("delta_G_rot", 0.05))
+              for x in ("--set", f"controller.{k}={v}")]]
+MENAGERIE_STYLE = ["--set", f"sim.model={HERE / 'gen3_menagerie_style.xml'}",
+                   "--set", "model.site=pinch_site", "--set", "model.payload=0.57"]
+# Measured (2-core CPU, float32, 1.5 s): handle velocities agree to 4e-7 m/s (of 0.02 m/s),
+# chatter_tv to 2e-6 relative (5.2607 N/s both), vel_rmse 2.1e-8 vs 2.9e-8 m/s (both float32
+# rounding of exact tracking), joint torques to 0.026 N·m of a 22 N·m peak. The two differ only
+# in how the sensor and handle are modelled (two distributed bodies vs a point mass at the site:
+# 0.3 kg moved 6.9 cm outward, ~5e-4 kg·m² of rotational inertia dropped), which moves the torque
+# the law asks for, not the admittance it tracks. Tolerances: ~20x the measured differences.
+SAME_ARM_VEL = 1e-5  # m/s
+SAME_ARM_RTOL = 1e-4  # chatter_tv
+SAME_ARM_TAU = 0.01  # |Δτ| relative to the peak torque
+
+
+@pytest.mark.slow
+def test_shipped_gen3_and_menagerie_style_gen3_agree(tmp_path):
+    import json
+    import xarray as xr
+
+    from vacjax import cli
+
+    out = {}
+    for name, extra in (("shipped", []), ("menagerie", MENAGERIE_STYLE)):
+        out[name] = tmp_path / name
+        assert cli.main(["simulate", *SAME_ARM, *extra, "--out", str(out[name])]) == 0
+    m = {k: json.loads((p / "summary.json").read_text())["metrics"] for k, p in out.items()}
+    for k in ("vel_rmse", "vel_max_abs", "chatter_tv"):
+        a, b = m["shipped"][k], m["menagerie"][k]
+        assert a is not None and b is not None
+        print(f"{k}: shipped {a:.4g}, menagerie-style {b:.4g}")
+    assert m["shipped"]["diverged"] == m["menagerie"]["diverged"] == 0
+    v = {k: xr.open_dataset(p / "trajectory.nc", engine="h5netcdf")["xdot"].values
+         for k, p in out.items()}
+    assert np.abs(v["shipped"] - v["menagerie"]).max() < SAME_ARM_VEL
+    assert m["menagerie"]["chatter_tv"] == pytest.approx(m["shipped"]["chatter_tv"],
+                                                         rel=SAME_ARM_RTOL)
+    tau = {k: xr.open_dataset(p / "trajectory.nc", engine="h5netcdf")["tau"].values
+           for k, p in out.items()}
+    peak = np.abs(tau["shipped"]).max()
+    assert np.abs(tau["shipped"] - tau["menagerie"]).max() < SAME_ARM_TAU * peak

@@ -255,12 +255,13 @@ _bounds_cache = functools.lru_cache(maxsize=256)(
 BOUND_KEYS = ("controller.delta_H", "controller.delta_S", "controller.delta_G")
 
 
-def fit_config(values: dict, flat, scenario_values, spec: ModelSpec, facts) -> dict:
+def fit_config(values: dict, flat, scenario_values, spec: ModelSpec, facts,
+               user_keys=None) -> dict:
     """Fit a configuration written for a shipped arm (a scenario's) to a user's arm, in place;
     what was chosen, for summary.json.
 
-    What the user set (``--set``, ``--config`` or a Python override that differs from the
-    scenario) is kept. From the scenario: ``sim.q0`` gives way to the file's posture (its
+    What the user set is kept: ``user_keys`` (``--set``, ``--config``, Python overrides), or,
+    where they are not known (None), the keys whose value differs from the scenario's. From the scenario: ``sim.q0`` gives way to the file's posture (its
     ``home`` keyframe, else first keyframe, else qpos0; ``model.q0`` wins) when it has the wrong
     length or the file has a keyframe; the shipped arm's link masses become their believed/true
     ratio on the arm's own masses (or are dropped if the link count differs); the file's joint
@@ -272,6 +273,8 @@ def fit_config(values: dict, flat, scenario_values, spec: ModelSpec, facts) -> d
         say(line)
 
     def user_set(key):
+        if user_keys is not None:
+            return key in user_keys
         return key in flat and (key not in scenario_values
                                 or not _same(flat[key], scenario_values[key]))
 

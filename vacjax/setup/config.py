@@ -430,8 +430,13 @@ def defaults() -> dict[str, Any]:
     return {k: v.default for k, v in SCHEMA.items()}
 
 
-def resolve(flat: Mapping[str, Any], scenario: str | None = None) -> Config:
-    """Validate a flat mapping (missing keys take defaults) into a :class:`Config`."""
+def resolve(flat: Mapping[str, Any], scenario: str | None = None,
+            user_keys: "frozenset[str] | None" = None) -> Config:
+    """Validate a flat mapping (missing keys take defaults) into a :class:`Config`.
+
+    ``user_keys``: the keys the user set over the scenario (:func:`load` knows them); a user's
+    arm keeps those and has the rest fitted to it (plant/own.py: fit_config). None: a key
+    counts as the user's where it differs from the scenario's value."""
     merged = defaults()
     for key, value in flat.items():
         if key not in SCHEMA:
@@ -476,7 +481,7 @@ def resolve(flat: Mapping[str, Any], scenario: str | None = None) -> Config:
         from vacjax.plant import own
 
         scen = scenario_overrides(scenario) if scenario in SCENARIOS else {}
-        arm = own.fit_config(out, flat, scen, spec, facts)
+        arm = own.fit_config(out, flat, scen, spec, facts, user_keys)
     _check_cross(out, spec, facts)
     return Config(values=out, scenario=scenario, facts=facts, arm=arm)
 
@@ -731,15 +736,20 @@ def load(
     flat: dict[str, Any] = {}
     if scenario is not None:
         flat.update(scenario_overrides(scenario))
+    user: set[str] = set()
     for f in files:
-        flat.update(load_toml(f))
+        layer = load_toml(f)
+        flat.update(layer)
+        user.update(layer)
     if isinstance(overrides, Mapping):
         flat.update(overrides)
+        user.update(overrides)
     else:
         for text in overrides:
             key, value = parse_override(text)
             flat[key] = value
-    return resolve(flat, scenario=scenario)
+            user.add(key)
+    return resolve(flat, scenario=scenario, user_keys=frozenset(user))
 
 
 def dumps_toml(tree: Mapping[str, Any]) -> str:
