@@ -110,19 +110,22 @@ metrics.transient = 0.05
 """
 
 
-def test_planar_arm_sweep_report_heatmap_verify(arms, tmp_path, capsys):
+@pytest.mark.parametrize("kind", ["planar", pytest.param("spatial", marks=pytest.mark.slow),
+                                  pytest.param("urdf", marks=pytest.mark.slow)])
+def test_arm_sweep_report_heatmap_verify(arms, kind, tmp_path, capsys):
     spec = tmp_path / "arm.toml"
-    spec.write_text(SWEEP)
+    spec.write_text(SWEEP if kind == "planar" else
+                    SWEEP.replace("paper-fig8-leading", "gen3-spatial-leading"))
     store = tmp_path / "arm.zarr"
-    assert cli.main(["sweep", str(spec), *_sets(arms["planar"]),
+    assert cli.main(["sweep", str(spec), *_sets(arms[kind]),
                      "--out", str(store), "--no-progress"]) == 0
     from vacjax.studies import sweep
 
     ds = sweep.open_store(store)
     assert np.isfinite(ds["vel_rmse"].values).all()
     fp = json.loads(ds.attrs["fingerprint"])
-    assert fp["dynamics"] == [f"{arms['planar'][0]}:chain"]
-    assert list(fp["files"]) == [f"model:{arms['planar'][0]}"]  # with its sha256
+    assert fp["dynamics"] == [f"{arms[kind][0]}:chain"]
+    assert list(fp["files"]) == [f"model:{arms[kind][0]}"]  # with its sha256
     assert cli.main(["--no-cache", "report", str(store), "--metrics", "vel_rmse"]) == 0
     png = tmp_path / "h.png"
     assert cli.main(["--no-cache", "heatmap", str(store), "--x", "plant.mass_error_scale",
@@ -185,6 +188,32 @@ def test_bad_arm_file_one_line_exit_2(case, tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0] and str(f) in err[0], err
         assert not out.exists()
+
+
+COMPARE = SWEEP.replace('"controller.delta_scale" = [0.5, 1.0]\n', "") + """
+[compare]
+baseline = "smc"
+metrics = ["vel_rmse", "chatter_tv"]
+bootstrap = 99
+
+[[compare.law]]
+label = "smc"
+"controller.law" = "smc"
+
+[[compare.law]]
+label = "admittance-ct"
+"controller.law" = "admittance-ct"
+"""
+
+
+@pytest.mark.slow
+def test_planar_arm_compare(arms, tmp_path):
+    spec = tmp_path / "cmp.toml"
+    spec.write_text(COMPARE)
+    out = tmp_path / "cmp"
+    assert cli.main(["compare", str(spec), *_sets(arms["planar"]), "--out", str(out),
+                     "--no-progress"]) == 0
+    assert "admittance-ct" in (out / "REPORT.md").read_text()
 
 
 @pytest.mark.slow
