@@ -22,7 +22,7 @@ from typing import Any, Mapping
 from vacjax import choices
 from vacjax.plant import models as _models
 from vacjax.plant.models import MODEL_SPECS, ModelSpec
-from vacjax.setup.scenarios import scenario_overrides
+from vacjax.setup.scenarios import SCENARIOS, scenario_overrides
 from vacjax.setup import schema
 from vacjax.setup.schema import ConfigError, Field, Train
 
@@ -515,6 +515,8 @@ class Config:
     scenario: str | None = None
     # The model facts the config implies, resolved once by resolve() and carried forward.
     facts: "_models.ModelFacts | None" = dataclasses.field(default=None, compare=False)
+    # A user's arm: what loading it did and what was fitted to it (plant/own.py: fit_config).
+    arm: "Mapping[str, Any] | None" = dataclasses.field(default=None, compare=False)
 
     def __getitem__(self, key: str) -> Any:
         try:
@@ -605,8 +607,13 @@ def defaults() -> dict[str, Any]:
     return {k: v.default for k, v in SCHEMA.items()}
 
 
-def resolve(flat: Mapping[str, Any], scenario: str | None = None) -> Config:
-    """Validate a flat mapping (missing keys take defaults) into a :class:`Config`."""
+def resolve(flat: Mapping[str, Any], scenario: str | None = None,
+            user_keys: "frozenset[str] | None" = None) -> Config:
+    """Validate a flat mapping (missing keys take defaults) into a :class:`Config`.
+
+    ``user_keys``: the keys the user set over the scenario (:func:`load` knows them); a user's
+    arm keeps those and has the rest fitted to it (plant/own.py: fit_config). None: a key
+    counts as the user's where it differs from the scenario's value."""
     merged = defaults()
     for key, value in flat.items():
         if key not in SCHEMA:
@@ -646,8 +653,14 @@ def resolve(flat: Mapping[str, Any], scenario: str | None = None) -> Config:
                 out[key] = tuple(rot_value if r else scalar for r in spec.rotational)
 
     facts = _models.facts(spec)
+    arm = None
+    if spec.source:  # a user's arm: fit what a scenario wrote for a shipped one (plant/own.py)
+        from vacjax.plant import own
+
+        scen = scenario_overrides(scenario) if scenario in SCENARIOS else {}
+        arm = own.fit_config(out, flat, scen, spec, facts, user_keys)
     _check_cross(out, spec, facts)
-    return Config(values=out, scenario=scenario, facts=facts)
+    return Config(values=out, scenario=scenario, facts=facts, arm=arm)
 
 
 def _resolve_model(merged: Mapping[str, Any]) -> tuple[ModelSpec, dict[str, Any]]:
@@ -900,15 +913,20 @@ def load(
     flat: dict[str, Any] = {}
     if scenario is not None:
         flat.update(scenario_overrides(scenario))
+    user: set[str] = set()
     for f in files:
-        flat.update(load_toml(f))
+        layer = load_toml(f)
+        flat.update(layer)
+        user.update(layer)
     if isinstance(overrides, Mapping):
         flat.update(overrides)
+        user.update(overrides)
     else:
         for text in overrides:
             key, value = parse_override(text)
             flat[key] = value
-    return resolve(flat, scenario=scenario)
+            user.add(key)
+    return resolve(flat, scenario=scenario, user_keys=frozenset(user))
 
 
 def dumps_toml(tree: Mapping[str, Any]) -> str:
