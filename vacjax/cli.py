@@ -13,6 +13,7 @@ COMMAND_MODULES = (
     "vacjax.studies.heatmap",
     "vacjax.studies.paper",
     "vacjax.studies.tune",
+    "vacjax.studies.certify",
     "vacjax.bench",
     "vacjax.docs",
     "vacjax.studies.compare",

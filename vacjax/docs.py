@@ -21,7 +21,7 @@ def tables() -> dict[str, tuple[str, Mapping[str, Field]]]:
     from vacjax.setup import config as config_lib
     from vacjax.setup import randomize
     from vacjax.setup import profiles
-    from vacjax.studies import sweep, tune
+    from vacjax.studies import certify, sweep, tune
 
     out: dict[str, tuple[str, Mapping[str, Field]]] = {
         "": ("configuration (scenario → --config TOML → --set key=value; the [config] table of "
@@ -33,6 +33,11 @@ def tables() -> dict[str, tuple[str, Mapping[str, Field]]]:
         "objective": ("the [objective] table of a tuning spec (loss weights)",
                       tune.OBJECTIVE_FIELDS),
         "heldout": ("the [heldout] table of a tuning spec", tune.HELDOUT_FIELDS),
+        "tune": ("the [tune] table of a tuning spec (risk measure and constraints)",
+                 tune.TUNE_FIELDS),
+        "certify": ("the [certify] table of a certificate spec", certify.CERTIFY_FIELDS),
+        "failure": ("the [failure] table of a certificate spec (failure modes)",
+                    certify.FAILURE_FIELDS),
     }
     for name, fields in profiles.PROFILE_FIELDS.items():
         if fields:

@@ -51,10 +51,25 @@ TRAJECTORY_VARS = {
 }
 
 
-def simulate(cfg: config_lib.Config, record_every: int | None = None):
-    """Run one configured instance. Returns (metrics as floats, trajectory as numpy, timing)."""
+def simulate(cfg: config_lib.Config, record_every: int | None = None, draw=None):
+    """Run one configured instance. Returns (metrics as floats, trajectory as numpy, timing).
+
+    ``draw``: ``(dist, seed, index)`` runs instance ``index`` of cell 0 of the randomised batch
+    ``randomize.cell_keys(seed, 0, ·)`` of the distribution ``dist`` (a ``[random]`` table)
+    instead of the config's nominal instance — the draw a sweep, a tuning or a certificate ran."""
+    import dataclasses
+
+    from vacjax.setup import randomize
+
     rec = cfg["sim.record_every"] if record_every is None else record_every
     setup, params, inst = assemble.from_config(cfg, record_every=max(rec, 1))
+    if draw is not None:
+        dist, seed, index = draw
+        setup = dataclasses.replace(setup, noisy=randomize.is_noisy(cfg, dist),
+                                    fidelity=randomize.fidelity_setup(cfg, dist))
+        batch = randomize.draw_batch(cfg, dist, randomize.cell_keys(int(seed), 0,
+                                                                    np.array([int(index)])))
+        inst = jax.tree.map(lambda a: a[0], batch)
     t0 = time.perf_counter()
     fn = compile_progress.compile_program(
         jax.jit(lambda p, i: rollout.run(setup, p, i)[:2]), params, inst,
@@ -299,7 +314,37 @@ def register(sub) -> None:
     figures.add_format_argument(p)
     p.add_argument("--record-every", type=int, default=None,
                    help="trajectory decimation in steps (default: sim.record_every)")
+    p.add_argument("--draw", default=None, metavar="FILE",
+                   help="TOML whose [random] table is a distribution: run one of its draws "
+                        "(--draw-seed, --draw-index) instead of the nominal instance")
+    p.add_argument("--draw-seed", type=int, default=0, help="seed of the drawn batch")
+    p.add_argument("--draw-index", type=int, default=0, help="index of the instance in it")
     p.set_defaults(func=main)
+
+
+def _draw_arg(args, cfg):
+    """(dist, seed, index) of --draw, validated (None without it)."""
+    if getattr(args, "draw", None) is None:
+        return None
+    import tomllib
+
+    from vacjax.setup import randomize
+
+    path = pathlib.Path(args.draw)
+    try:
+        dist = tomllib.loads(path.read_text()).get("random")
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise config_lib.ConfigError(f"--draw {args.draw!r}: unreadable ({e})") from None
+    if not isinstance(dist, dict):
+        raise config_lib.ConfigError(f"--draw {args.draw!r}: expected a TOML file with a "
+                                     f"[random] table")
+    randomize.validate(dist, cfg)
+    for name in ("draw_seed", "draw_index"):
+        v = getattr(args, name)
+        if not 0 <= v < 2**63:
+            raise config_lib.ConfigError(f"--{name.replace('_', '-')} {v}: expected an integer "
+                                         f"in [0, 2**63)")
+    return dist, args.draw_seed, args.draw_index
 
 
 def main(args) -> int:
@@ -312,11 +357,13 @@ def main(args) -> int:
                                      f"number of steps between recorded samples")
     cfg = config_lib.load(args.scenario, tuple(args.config), tuple(args.set))
     config_lib.check_scored(cfg)
+    draw = _draw_arg(args, cfg)
     out = check_out(args.out)
     print(f"vacjax simulate: scenario {cfg.scenario}, model {cfg['sim.model']}, "
-          f"{cfg['sim.duration']} s at dt = {cfg['sim.dt']} s on {provenance.device()}",
-          file=sys.stderr)
-    metrics, traj, elapsed = simulate(cfg, args.record_every)
+          f"{cfg['sim.duration']} s at dt = {cfg['sim.dt']} s on {provenance.device()}"
+          + (f", instance {args.draw_index} of the draws of {args.draw} (seed {args.draw_seed})"
+             if draw else ""), file=sys.stderr)
+    metrics, traj, elapsed = simulate(cfg, args.record_every, draw)
     write_outputs(out, cfg, metrics, traj, args.format)
     print(f"compile + run {elapsed:.1f} s; wrote {out}/trajectory.nc, summary.json, "
           f"figure.{args.format}", file=sys.stderr)

@@ -5,7 +5,8 @@ objective (a scan of :func:`vacjax.sim.rollout.step` with a loss accumulator, in
 evaluation. The spec format, parametrisations and objective are in docs/tune.md.
 
 Files: ``trainable`` (what can be trained and its parametrisation), ``spec`` (the tuning spec),
-``objective`` (the differentiable loss), ``optimizer`` (the optax update), ``training`` (the
+``objective`` (the differentiable loss), ``risk`` (CVaR, worst case and the augmented
+Lagrangian of the constraints), ``optimizer`` (the optax update), ``training`` (the
 loop with checkpoints), ``outputs`` (gains, config, history, loss plot), ``heldout`` (the
 held-out evaluation), ``study`` (train, then write and evaluate), ``command`` (``vacjax tune``).
 """
@@ -18,15 +19,17 @@ from .objective import (TERMS, LossAcc, _Static, _weights, batch_terms, combine,
                         objective_fn, static_of)
 from .optimizer import compiled_terms, compiled_update, make_optimizer
 from .outputs import plot_history, tuned_config, write_gains, write_history
+from .risk import CONSTRAINABLE, RISK_MEASURES, Constraint, cvar, parse_constraints
 from .spec import (HELDOUT_FIELDS, HELDOUT_KEYS, OBJECTIVE_FIELDS, OBJECTIVE_KEYS, SCHEDULES,
-                   TRAIN_FIELDS, TRAIN_KEYS, TuneSpec, load_spec)
-from .study import run_study
+                   TRAIN_FIELDS, TRAIN_KEYS, TUNE_FIELDS, TUNE_KEYS, TuneSpec, load_spec)
+from .study import constraint_lines, constraint_report, run_study
 from .trainable import (CATEGORICAL, TRAINABLE, TRANSFORMS, Param, Trainable, apply_z,
                         initial_z, parse_params, theta_of)
 from .training import CHECKPOINT, train, training_batch
 
 __all__ = [
-    "CATEGORICAL", "CHECKPOINT", "HELDOUT_FIELDS", "HELDOUT_KEYS", "LossAcc", "MIN_CI_SAMPLES",
+    "CATEGORICAL", "CHECKPOINT", "CONSTRAINABLE", "Constraint", "RISK_MEASURES", "TUNE_FIELDS",
+    "TUNE_KEYS", "constraint_lines", "constraint_report", "cvar", "parse_constraints", "HELDOUT_FIELDS", "HELDOUT_KEYS", "LossAcc", "MIN_CI_SAMPLES",
     "OBJECTIVE_FIELDS", "OBJECTIVE_KEYS", "Param", "SCHEDULES", "TERMS", "TRAINABLE",
     "TRAIN_FIELDS", "TRAIN_KEYS", "TRANSFORMS", "Trainable", "TuneSpec", "_Static", "_weights",
     "apply_z", "batch_terms", "bootstrap_mean", "combine", "compiled_terms", "compiled_update",

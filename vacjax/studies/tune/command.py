@@ -9,7 +9,7 @@ from vacjax import provenance
 
 from .heldout import heldout_summary
 from .spec import load_spec
-from .study import run_study
+from .study import constraint_lines, run_study
 
 
 def register(sub) -> None:
@@ -42,12 +42,21 @@ def main(args) -> int:
 
 
 def _main_locked(args, spec) -> int:
+    risk = spec.tune["objective"]
+    if risk == "cvar":
+        risk = f"CVaR over the worst {spec.tune['alpha']:g} of the batch"
+    print(f"vacjax tune: objective {risk}"
+          + (f", constraints {', '.join(c.text for c in spec.constraints)} (augmented "
+             f"Lagrangian, ρ = {spec.tune['penalty']:g})" if spec.constraints else ""),
+          file=sys.stderr)
     print(f"vacjax tune: {len(spec.params)} trainable keys "
           f"({', '.join(p.key for p in spec.params)}), batch {spec.train['batch']}, "
           f"{spec.cfg['sim.duration']} s horizon, {spec.train['steps']} steps on "
           f"{provenance.device()}", file=sys.stderr)
     ck = run_study(spec, args.out, progress=not args.no_progress,
                    evaluate_heldout=not args.no_eval, fmt=args.format)
+    for line in constraint_lines(ck.get("constraints", [])):
+        print(line, file=sys.stderr)
     if "evaluation" in ck:
         for line in heldout_summary(ck["evaluation"]):
             print(line, file=sys.stderr)

@@ -17,6 +17,7 @@ from vacjax.setup import randomize
 from vacjax.sim import rollout
 from vacjax.sim import step as step_lib
 
+from . import risk as risk_lib
 from .spec import TuneSpec
 from .trainable import Param, apply_z
 
@@ -24,7 +25,9 @@ from .trainable import Param, apply_z
 class LossAcc(NamedTuple):
     """Running sums of one instance (scalars): ‖ẋ − ẋ_c‖² (m²/s²), smooth |Δu| (N), relative
     overspeed², relative torque excess², steps after divergence; and, as diagnostics without
-    gradient, the axis-steps on the low-speed rule and on the power envelope (eq. 2, 5)."""
+    gradient, the axis-steps on the low-speed rule and on the power envelope (eq. 2, 5); and,
+    for constraints, the running max of (|ẋ_i| − ẋ_max,i)⁺ (m/s, the study's overspeed_max) and
+    the count of steps that break the passivity condition of eq. 6 (passivity_violations)."""
 
     vel: jax.Array
     tv: jax.Array
@@ -34,6 +37,8 @@ class LossAcc(NamedTuple):
     low_speed: jax.Array
     envelope: jax.Array
     u_prev: jax.Array  # (n,) last live control force, N, N·m
+    over_max: jax.Array
+    passivity: jax.Array
 
 
 TERMS = ("vel_mse", "chatter_tv", "overspeed", "torque", "diverged")
@@ -42,7 +47,7 @@ TERMS = ("vel_mse", "chatter_tv", "overspeed", "torque", "diverged")
 def _loss_step(setup: types.Setup, plant, params: types.Params, inst: types.Instance,
                chatter_eps: float, carry):
     state, L = carry
-    new, rec, _ = step_lib.step(setup, plant, params, inst, state)
+    new, rec, st = step_lib.step(setup, plant, params, inst, state)
     trans = np.array(plant.spec.translational)
     active = (state.k >= setup.transient_steps).astype(L.vel.dtype)
     live = ~rec.diverged
@@ -57,6 +62,13 @@ def _loss_step(setup: types.Setup, plant, params: types.Params, inst: types.Inst
     has = lim > 0
     excess = jax.nn.relu(jnp.abs(rec.tau_cmd) / jnp.where(has, lim, 1.0) - 1.0)
     torque = jnp.sum(jnp.where(has, excess, 0.0) ** 2)
+    # the study's overspeed_max (vacjax.sim.metrics): max over steps and axes of (|ẋ_i| − ẋ_max,i)⁺
+    over_abs = jnp.max(jnp.where(trans, jax.nn.relu(jnp.abs(rec.xdot) - params.xdot_max), 0.0))
+    # the study's passivity_violations: ½K̇x̃² > μDx̃̇² on some axis beyond K̇'s rounding (eq. 6)
+    x_tilde = rec.x_c - rec.x_r
+    slack = (2.0 * jnp.finfo(L.vel.dtype).eps * (jnp.abs(rec.K_d) + jnp.abs(st.K_d_prev))
+             / setup.dt * x_tilde**2)
+    passivity_bad = jnp.any(st.margin < -slack - 1e-12).astype(L.vel.dtype)
     v_rel = jax.lax.stop_gradient(rec.xdot - rec.xdot_r)  # what D of eq. 2 sees
     power = jnp.abs(jax.lax.stop_gradient(rec.f_meas) * v_rel)
     L = LossAcc(
@@ -68,6 +80,8 @@ def _loss_step(setup: types.Setup, plant, params: types.Params, inst: types.Inst
         low_speed=L.low_speed + jnp.sum(trans & (jnp.abs(v_rel) < params.xdot_min)),
         envelope=L.envelope + jnp.sum(trans & (power > params.f_n * params.xdot_max)),
         u_prev=jnp.where(live, rec.u, L.u_prev),
+        over_max=jnp.where(w > 0, jnp.maximum(L.over_max, over_abs), L.over_max),
+        passivity=L.passivity + w * jax.lax.stop_gradient(passivity_bad),
     )
     # The study metrics are not accumulated: their norms (√ at 0) and histograms would put NaN
     # into the backward pass through zero cotangents, and the loss does not need them.
@@ -84,7 +98,7 @@ def instance_terms(setup: types.Setup, params: types.Params, inst: types.Instanc
     dtype = state.qpos.dtype
     z = jnp.zeros((), dtype)
     carry = rollout.with_instance_axis(
-        (state, LossAcc(z, z, z, z, z, z, z, jnp.zeros((plant.n,), dtype))), inst)
+        (state, LossAcc(z, z, z, z, z, z, z, jnp.zeros((plant.n,), dtype), z, z)), inst)
     body = lambda c, _: (_loss_step(setup, plant, params, inst, chatter_eps, c), None)
     n = setup.n_steps
     if segment > 0 and segment < n:
@@ -110,6 +124,9 @@ def instance_terms(setup: types.Setup, params: types.Params, inst: types.Instanc
         "diverged": L.dead / n_active,
         "frac_low_speed": L.low_speed / (n * n_t),
         "frac_envelope": L.envelope / (n * n_t),
+        "overspeed_max": L.over_max,
+        "passivity_violations": L.passivity,
+        "diverged_flag": (L.dead > 0).astype(dtype),
     }
 
 
@@ -140,15 +157,43 @@ class _Static:
     params: tuple[Param, ...]
     chatter_eps: float
     segment: int
+    risk: str = "mean"
+    alpha: float = 1.0
+    constraints: tuple = ()
+
+
+def surrogate(per: Mapping[str, jax.Array], metric: str) -> jax.Array:
+    """Per-instance value (B,) of a constrainable metric (risk.CONSTRAINABLE) from the terms."""
+    if metric == "vel_rmse":
+        return jnp.sqrt(per["vel_mse"])
+    return per[risk_lib.CONSTRAINABLE[metric][0]]
 
 
 def objective_fn(static: _Static):
-    """loss(z, base_params, inst, weights, norms) → (loss, terms). Pure."""
+    """loss(z, base_params, inst, weights, norms, duals={}) → (loss, terms). Pure.
 
-    def loss(z, base, inst, weights, norms):
+    ``terms`` are batch means of the instance terms; with constraints they also hold
+    ``objective`` (the risk measure f without the augmented-Lagrangian terms) and
+    ``constraints`` (each constraint's value on the batch, (J,)). ``duals``: ``lam`` (J,) and
+    ``rho`` of the augmented Lagrangian (:mod:`.risk`), unused without constraints."""
+
+    def loss(z, base, inst, weights, norms, duals=None):
         params = apply_z(static.params, base, z)
-        terms = batch_terms(static.setup, params, inst, static.chatter_eps, static.segment)
-        return combine(terms, weights, norms), terms
+        per = jax.vmap(lambda i: instance_terms(static.setup, params, i, static.chatter_eps,
+                                                static.segment))(inst)
+        terms = {k: jnp.mean(v) for k, v in per.items()}  # = batch_terms
+        if static.risk == "mean" or (static.risk == "cvar" and static.alpha == 1.0):
+            # CVaR_1 is the mean: the same program, so α = 1 gives the mean's bits
+            f = combine(terms, weights, norms)
+        else:
+            f = risk_lib.risk(combine(per, weights, norms), static.risk, static.alpha)
+        if not static.constraints:
+            return f, terms
+        values = jnp.stack([c.batch_value(surrogate(per, c.metric))
+                            for c in static.constraints])
+        g = jnp.stack([c.g(values[j]) for j, c in enumerate(static.constraints)])
+        total = f + risk_lib.penalty(g, duals["lam"], duals["rho"])
+        return total, {**terms, "objective": f, "constraints": values}
 
     return loss
 
@@ -163,4 +208,5 @@ def static_of(spec: TuneSpec) -> _Static:
     setup = dataclasses.replace(setup, noisy=randomize.is_noisy(spec.cfg, spec.dist),
                                 fidelity=randomize.fidelity_setup(spec.cfg, spec.dist))
     return _Static(setup, spec.params, float(spec.objective["chatter_eps"]),
-                   _segment(spec.train, setup.n_steps))
+                   _segment(spec.train, setup.n_steps), spec.tune["objective"],
+                   float(spec.tune["alpha"]), spec.constraints)

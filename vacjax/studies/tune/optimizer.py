@@ -40,8 +40,9 @@ def make_optimizer(train: Mapping[str, Any]):
 
 
 def compiled_update(static: _Static, train: Mapping[str, Any]):
-    """jit(update): (z, opt_state, base, inst, weights, norms) → (z', opt', loss, terms,
-    grad_norm, ok). A step whose loss or gradient is not finite is *not applied* (z' = z,
+    """jit(update): (z, opt_state, base, inst, weights, norms, duals) → (z', opt', loss, terms,
+    grad_norm, ok); ``duals`` are the augmented Lagrangian's multipliers and penalty ({} without
+    constraints). A step whose loss or gradient is not finite is *not applied* (z' = z,
     opt' = opt_state) and reported with ok = False. Cached per (static, optimiser settings)."""
     hyper = tuple(sorted((k, train[k]) for k in ("steps", "lr", "schedule", "warmup",
                                                   "end_lr_frac", "clip")))
@@ -54,9 +55,9 @@ def _build_update(static: _Static, train: Mapping[str, Any]):
     opt, _ = make_optimizer(train)
     loss = objective_fn(static)
 
-    def update(z, opt_state, base, inst, weights, norms):
+    def update(z, opt_state, base, inst, weights, norms, duals):
         (value, terms), grads = jax.value_and_grad(loss, has_aux=True)(
-            z, base, inst, weights, norms)
+            z, base, inst, weights, norms, duals)
         gnorm = _global_norm(grads)
         ok = jnp.isfinite(value) & jnp.isfinite(gnorm)
         safe = jax.tree.map(lambda g: jnp.where(ok, g, 0.0), grads)

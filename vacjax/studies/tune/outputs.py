@@ -56,6 +56,20 @@ def write_history(path: pathlib.Path, spec: TuneSpec, history: list[dict]) -> No
     for t in units:
         data[f"term_{t}"] = ("step", np.array([h[f"term_{t}"] for h in history]),
                              {"units": units[t]})
+    for j, c in enumerate(spec.constraints):
+        data[f"constraint_{c.metric}"] = (
+            "step", np.array([h[f"constraint_{c.metric}"] for h in history]),
+            {"units": cf.udunits(c.units), "long_name": f"{c.text} (worst training instance)",
+             "bound": c.bound})
+        data[f"multiplier_{c.metric}"] = (
+            "step", np.array([h["multipliers"][j] for h in history]),
+            {"long_name": f"augmented-Lagrangian multiplier of {c.text} at the step"})
+    if spec.constraints:
+        data["objective"] = ("step", np.array([h["objective"] for h in history]),
+                             {"long_name": "risk measure f without the augmented-Lagrangian "
+                                           "terms"})
+        data["feasible"] = ("step", np.array([h["feasible"] for h in history], np.int8),
+                            {"long_name": "1: every constraint held on the training batch"})
     for p in spec.params:
         vals = np.array([h[f"param_{p.key}"] for h in history], float)
         name = p.key.replace(".", "__")

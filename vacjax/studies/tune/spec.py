@@ -18,6 +18,7 @@ from vacjax.setup import schema
 from vacjax.setup.config import ConfigError
 from vacjax.setup.schema import Field
 
+from .risk import CONSTRAINABLE, RISK_MEASURES, parse_constraints
 from .trainable import Param, parse_params
 
 
@@ -64,6 +65,20 @@ HELDOUT_FIELDS: dict[str, Field] = {
     "duration": Field("float", 0.0, "held-out horizon (0: the training horizon)", units="s",
                       min=0.0),
 }
+# [tune]: the risk measure of the batch and the constraints (vacjax.studies.tune.risk)
+TUNE_FIELDS: dict[str, Field] = {
+    "objective": Field("str", "mean", "risk measure of the batch's per-instance losses (cvar: "
+                       "mean of the worst alpha fraction; worst: the maximum)",
+                       choices=RISK_MEASURES),
+    "alpha": Field("float", 0.2, "tail fraction of the CVaR, in (0, 1] (1: the mean)", gt=0.0,
+                   max=1.0),
+    "constraints": Field("strs", (), "constraints on the batch's worst instance, e.g. "
+                         "\"overspeed_max <= 0.005\", \"diverged = 0\" (augmented Lagrangian; "
+                         "metrics: " + ", ".join(sorted(CONSTRAINABLE)) + ")"),
+    "penalty": Field("float", 10.0, "penalty ρ of the augmented Lagrangian (on the relative "
+                     "violation (c − b)/|b|)", gt=0.0),
+}
+TUNE_KEYS = {k: f.default for k, f in TUNE_FIELDS.items()}
 OBJECTIVE_KEYS = {k: f.default for k, f in OBJECTIVE_FIELDS.items()}
 TRAIN_KEYS = {k: f.default for k, f in TRAIN_FIELDS.items()}
 HELDOUT_KEYS = {k: f.default for k, f in HELDOUT_FIELDS.items()}
@@ -79,6 +94,8 @@ class TuneSpec:
     heldout: dict
     heldout_dist: dict
     text: str  # canonical JSON of the spec (for the resume check)
+    tune: dict = dataclasses.field(default_factory=lambda: dict(TUNE_KEYS))
+    constraints: tuple = ()
 
     @property
     def digest(self) -> str:
@@ -101,7 +118,7 @@ def load_spec(source: str | os.PathLike | Mapping[str, Any],
             raw = tomllib.loads(path.read_text())
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"tune spec {str(path)!r}: not valid TOML ({e})") from None
-    known = ("scenario", "config", "random", "params", "objective", "train", "heldout")
+    known = ("scenario", "config", "random", "params", "objective", "train", "heldout", "tune")
     for k in raw:
         if k not in known:
             raise schema.unknown_key(f"tune spec: {k}", raw[k], known, what="top-level key",
@@ -154,5 +171,22 @@ def load_spec(source: str | os.PathLike | Mapping[str, Any],
     if cfg.n_steps <= int(round(cfg["metrics.transient"] / cfg["sim.dt"])):
         raise ConfigError(f"train.duration = {train['duration']!r}: expected a horizon longer "
                           f"than metrics.transient = {cfg['metrics.transient']!r} s")
+    tune, constraints = _check_tune(raw.get("tune", {}))
     text = json.dumps({"spec": raw, "overrides": list(overrides)}, sort_keys=True, default=str)
-    return TuneSpec(cfg, dist, params, objective, train, heldout, heldout_dist, text)
+    return TuneSpec(cfg, dist, params, objective, train, heldout, heldout_dist, text, tune,
+                    constraints)
+
+
+def _check_tune(table) -> tuple[dict, tuple]:
+    """The [tune] table: risk measure, α in (0, 1], constraints on known metrics."""
+    if isinstance(table, Mapping) and "alpha" in table:
+        a = table["alpha"]
+        if isinstance(a, bool) or not isinstance(a, (int, float)) or not 0 < a <= 1:
+            raise ConfigError(f"tune.alpha = {a!r}: expected a number in (0, 1] (the tail "
+                              f"fraction of the CVaR)", key="tune.alpha", value=a,
+                              expected="a number in (0, 1]")
+    if isinstance(table, Mapping) and isinstance(table.get("constraints"), (list, tuple)):
+        # parsed first: an unknown metric names the metric, not the schema's "strs" type
+        parse_constraints(table["constraints"])
+    tune = schema.check_table("tune", table, TUNE_FIELDS)
+    return tune, parse_constraints(list(tune["constraints"]))

@@ -18,6 +18,7 @@ from vacjax.setup import randomize
 from vacjax.setup.config import ConfigError
 from vacjax.studies import checkpoint, sharding
 
+from . import risk as risk_lib
 from .objective import _weights, static_of
 from .optimizer import compiled_terms, compiled_update
 from .spec import TuneSpec
@@ -96,7 +97,10 @@ def train(spec: TuneSpec, out: str | os.PathLike, *, stop_after: int | None = No
         ck = {"digest": spec.digest, "step": 0, "z": _to_numpy(z),
               "opt_state": _to_numpy(opt.init(z)), "norms": norms, "history": [],
               "best": math.inf, "best_z": _to_numpy(z), "best_step": -1, "since_best": 0,
-              "stopped": None}
+              "stopped": None, "multipliers": [0.0] * len(spec.constraints),
+              "best_feasible": False}
+    ck.setdefault("multipliers", [0.0] * len(spec.constraints))
+    ck.setdefault("best_feasible", False)
     ck["z"] = jax.tree.map(jnp.asarray, ck["z"])
     ck["opt_state"] = jax.tree.map(jnp.asarray, ck["opt_state"])
     norms = {k: jnp.asarray(v, base.M.dtype) for k, v in ck["norms"].items()}
@@ -105,6 +109,13 @@ def train(spec: TuneSpec, out: str | os.PathLike, *, stop_after: int | None = No
     patience = int(spec.train["patience"])
     min_delta = float(spec.train["min_delta"])
     inst = None if spec.train["resample"] else training_batch(spec, 0)
+    rho = float(spec.tune["penalty"])
+
+    def duals():
+        if not spec.constraints:
+            return {}
+        return {"lam": jnp.asarray(ck["multipliers"], base.M.dtype),
+                "rho": jnp.asarray(rho, base.M.dtype)}
 
     def save():
         _save_checkpoint(out, {**ck, "z": _to_numpy(ck["z"]),
@@ -114,7 +125,7 @@ def train(spec: TuneSpec, out: str | os.PathLike, *, stop_after: int | None = No
         update = compile_progress.compile_program(
             update, ck["z"], ck["opt_state"], base,
             inst if inst is not None else training_batch(spec, ck["step"]), weights, norms,
-            key=("tune-update", static, id(update)),
+            duals(), key=("tune-update", static, id(update)),
             what="gradient step for "
                  + compile_progress.describe_batch(spec.train["batch"], static.setup))
     bar = compile_progress.bar(total=steps, initial=ck["step"], desc="tune", unit="step",
@@ -128,7 +139,9 @@ def train(spec: TuneSpec, out: str | os.PathLike, *, stop_after: int | None = No
             batch = inst if inst is not None else training_batch(spec, k)
             t0 = time.perf_counter()
             z_new, opt_new, loss, terms, gnorm, ok = update(z, ck["opt_state"], base, batch,
-                                                            weights, norms)
+                                                            weights, norms, duals())
+            terms = dict(terms)
+            values = np.asarray(terms.pop("constraints", np.zeros(0)), float)
             loss, gnorm, ok = float(loss), float(gnorm), bool(ok)
             row = {"step": k, "loss": loss, "grad_norm": gnorm, "accepted": ok,
                    "seconds": time.perf_counter() - t0,
@@ -136,9 +149,32 @@ def train(spec: TuneSpec, out: str | os.PathLike, *, stop_after: int | None = No
                    **{f"param_{p}": v.tolist() for p, v in theta_of(spec.params, z).items()}}
             new = {"step": k + 1, "z": z_new, "opt_state": opt_new,
                    "history": ck["history"] + [row]}
-            if ok and (not math.isfinite(ck["best"])
-                       or loss < ck["best"] - min_delta * abs(ck["best"])):
-                new.update(best=loss, best_z=_to_numpy(z), best_step=k, since_best=0)
+            # the loss that ranks the gains: f alone when constrained (the AL terms move with λ)
+            score = float(terms["objective"]) if spec.constraints else loss
+            feasible = True
+            if spec.constraints:
+                g = np.array([c.g(v) for c, v in zip(spec.constraints, values)])
+                feasible = bool(np.all(np.isfinite(g)) and np.all(g <= 0))
+                row.update({"objective": score, "feasible": feasible,
+                            "multipliers": list(ck["multipliers"]),
+                            **{f"constraint_{c.metric}": float(v)
+                               for c, v in zip(spec.constraints, values)}})
+                if ok:  # eq. of risk.update_multipliers, once per step at the step's point
+                    new["multipliers"] = risk_lib.update_multipliers(
+                        ck["multipliers"], g, rho).tolist()
+            if spec.constraints:  # a feasible point beats every infeasible one, which rank
+                # by their largest relative violation
+                score = score if feasible else float(np.max(g))
+                same = feasible == ck["best_feasible"]
+                better = (feasible and not ck["best_feasible"]) or same and (
+                    not math.isfinite(ck["best"])
+                    or score < ck["best"] - min_delta * abs(ck["best"]))
+            else:
+                better = (not math.isfinite(ck["best"])
+                          or score < ck["best"] - min_delta * abs(ck["best"]))
+            if ok and better:
+                new.update(best=score, best_z=_to_numpy(z), best_step=k, since_best=0,
+                           best_feasible=feasible)
             elif ok:
                 new["since_best"] = ck["since_best"] + 1
             else:
