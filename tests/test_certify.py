@@ -21,6 +21,11 @@ from vacjax.setup.config import ConfigError
 from vacjax.studies import certify
 
 
+# binomtest finds the interval's ends by root finding (brentq at its default tolerance); ours is
+# the Beta quantile in closed form: they agree to the root finder's ~1e-9 relative
+ROOT_FINDER_RTOL = 1e-8
+
+
 @pytest.mark.parametrize("k, n", [(0, 2995), (0, 10), (1, 3000), (3, 50), (7, 7), (12, 400)])
 @pytest.mark.parametrize("beta", [0.05, 0.01, 0.2])
 def test_upper_bound_equals_scipy_clopper_pearson(k, n, beta):
@@ -30,11 +35,11 @@ def test_upper_bound_equals_scipy_clopper_pearson(k, n, beta):
     # the one-sided bound at 1 − β is the upper end of the two-sided interval at 1 − 2β
     two_sided = scipy.stats.binomtest(k, n).proportion_ci(confidence_level=1 - 2 * beta,
                                                           method="exact").high
-    np.testing.assert_allclose(ours, one_sided, rtol=1e-10)
-    np.testing.assert_allclose(ours, two_sided, rtol=1e-10)
+    np.testing.assert_allclose(ours, one_sided, rtol=ROOT_FINDER_RTOL)
+    np.testing.assert_allclose(ours, two_sided, rtol=ROOT_FINDER_RTOL)
     lo = scipy.stats.binomtest(k, n, alternative="greater").proportion_ci(
         confidence_level=1 - beta, method="exact").low
-    np.testing.assert_allclose(certify.lower_bound(k, n, beta), lo, rtol=1e-10, atol=1e-15)
+    np.testing.assert_allclose(certify.lower_bound(k, n, beta), lo, rtol=ROOT_FINDER_RTOL, atol=1e-15)
 
 
 def test_zero_failure_plan():

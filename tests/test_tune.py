@@ -179,11 +179,11 @@ def test_non_finite_step_is_rejected(spec, monkeypatch, tmp_path):
     def poisoned(static, train):
         fn, opt = real
 
-        def update(z, opt_state, base, inst, weights, norms):
+        def update(z, opt_state, base, inst, weights, norms, duals):
             calls.append(1)
             if len(calls) == 2:  # the second step sees a NaN normaliser → NaN loss and gradient
                 norms = {k: jnp.full_like(v, jnp.nan) for k, v in norms.items()}
-            return fn(z, opt_state, base, inst, weights, norms)
+            return fn(z, opt_state, base, inst, weights, norms, duals)
 
         return update, opt
 
@@ -245,3 +245,89 @@ def test_outputs(spec, uninterrupted):
         assert r["ci95"][0] <= r["mean"] <= r["ci95"][1]
     assert ev["heldout"]["seed"] != spec.train["seed"]
     assert ev["gains"]["paper"]["controller.lam"] == list(spec.cfg["controller.lam"])
+
+
+# --------------------------------------------------------------------------------------------
+# [evaluation]: held-out distributions
+# --------------------------------------------------------------------------------------------
+
+
+def _with_evaluation(**extra):
+    raw = _raw()
+    raw["evaluation"] = {
+        "batch": 4,
+        "distributions": {
+            "heavy": {"config": {"plant.true_masses": [4.4, 1.9, 2.1]}},
+            "same": {},
+        },
+        **extra,
+    }
+    return raw
+
+
+def test_evaluation_table_is_validated():
+    spec = tune.load_spec(_with_evaluation())
+    d = spec.evaluation["distributions"]
+    assert d["same"]["same_as_training"] and not d["heavy"]["same_as_training"]
+    assert spec.evaluation["alpha"] == spec.tune["alpha"]
+    # [evaluation] is not part of the training's digest: adding it later resumes the training
+    assert spec.digest == tune.load_spec(_raw()).digest
+    for extra, words in (({"metrics": ["vel_rsme"]}, ["evaluation.metrics[0]", "vel_rsme"]),
+                         ({"gains": {"mean": "nowhere.toml"}}, ["evaluation.gains.mean",
+                                                                 "not found"]),
+                         ({"gains": {"paper": "x.toml"}}, ["evaluation.gains.paper", "taken"]),
+                         ({"alpha": 0.0}, ["evaluation.alpha"])):
+        with pytest.raises(ConfigError) as e:
+            tune.load_spec(_with_evaluation(**extra))
+        for w in words:
+            assert w in str(e.value), str(e.value)
+    raw = _with_evaluation()
+    raw["evaluation"]["distributions"]["arm"] = {"config": {"sim.model": "gen3"}}
+    with pytest.raises(ConfigError, match="sim.model"):
+        tune.load_spec(raw)
+
+
+def test_cli_warns_of_a_held_out_distribution_identical_to_training(tmp_path, capsys,
+                                                                    monkeypatch):
+    import tomli_w
+
+    spec = tmp_path / "spec.toml"
+    spec.write_text(tomli_w.dumps(_with_evaluation()))
+    monkeypatch.setattr(tune.command, "run_study", lambda *a, **k: {})  # no work: the warning
+    assert cli.main(["--no-cache", "tune", str(spec), "--out", str(tmp_path / "o")]) == 0
+    err = capsys.readouterr().err
+    assert "warning: evaluation.distributions.same is identical to the training" in err
+    assert "distributions.heavy" not in err
+
+
+@pytest.mark.slow
+def test_evaluation_under_shift_reports_mean_cvar_failures_paired_cis_and_gap():
+    provenance.enable_compilation_cache()
+    raw = _with_evaluation(metrics=["vel_rmse", "chatter_tv"], alpha=0.5)
+    raw["heldout"]["batch"] = 4
+    spec = tune.load_spec(raw)
+    lam = list(spec.cfg["controller.lam"])
+    lam[0] = lam[1] = 600.0
+    sets = {"paper": {}, "tuned": {"controller.lam": lam}}
+    shift = tune.evaluate_shift(spec, sets, progress=False)
+    assert any("same" in w and "identical" in w for w in shift["warnings"])
+    for name in ("heavy", "same"):
+        for g in sets:
+            r = shift["distributions"][name]["gain_sets"][g]
+            assert r["failure_frac"] == 0.0
+            s = r["metrics"]["vel_rmse"]
+            assert s["n"] == 4 and s["cvar"] >= s["mean"] > 0
+            lo, hi = s["cvar_ci95"]
+            assert lo <= s["cvar"] <= hi
+            assert s["gap"]["mean"] == pytest.approx(
+                s["mean"] - shift["training"][g]["vel_rmse"]["mean"])
+        p = shift["distributions"][name]["gain_sets"]["tuned"]["metrics"]["vel_rmse"]["vs_paper"]
+        assert p["n_pairs"] == 4
+        lo, hi = p["mean_diff_ci95"]
+        assert lo <= p["mean_diff"] <= hi
+    # "same" is the training distribution on other seeds: its gap is sampling noise only, the
+    # heavier payload's is a shift; both finite numbers
+    assert all(np.isfinite(shift["distributions"][n]["gain_sets"]["paper"]["metrics"]
+                           ["chatter_tv"]["gap"]["cvar"]) for n in ("heavy", "same"))
+    lines = tune.shift_lines(shift)
+    assert any(line.startswith("heavy: ") and "CVaR_0.5" in line for line in lines)

@@ -35,6 +35,8 @@ def tables() -> dict[str, tuple[str, Mapping[str, Field]]]:
         "heldout": ("the [heldout] table of a tuning spec", tune.HELDOUT_FIELDS),
         "tune": ("the [tune] table of a tuning spec (risk measure and constraints)",
                  tune.TUNE_FIELDS),
+        "evaluation": ("the [evaluation] table of a tuning spec (held-out distributions)",
+                       tune.EVALUATION_FIELDS),
         "certify": ("the [certify] table of a certificate spec", certify.CERTIFY_FIELDS),
         "failure": ("the [failure] table of a certificate spec (failure modes)",
                     certify.FAILURE_FIELDS),

@@ -20,7 +20,8 @@ from .objective import (TERMS, LossAcc, _Static, _weights, batch_terms, combine,
 from .optimizer import compiled_terms, compiled_update, make_optimizer
 from .outputs import plot_history, tuned_config, write_gains, write_history
 from .risk import CONSTRAINABLE, RISK_MEASURES, Constraint, cvar, parse_constraints
-from .spec import (HELDOUT_FIELDS, HELDOUT_KEYS, OBJECTIVE_FIELDS, OBJECTIVE_KEYS, SCHEDULES,
+from .heldout import evaluate_shift, shift_lines
+from .spec import (EVALUATION_FIELDS, HELDOUT_FIELDS, HELDOUT_KEYS, OBJECTIVE_FIELDS, OBJECTIVE_KEYS, SCHEDULES,
                    TRAIN_FIELDS, TRAIN_KEYS, TUNE_FIELDS, TUNE_KEYS, TuneSpec, load_spec)
 from .study import constraint_lines, constraint_report, run_study
 from .trainable import (CATEGORICAL, TRAINABLE, TRANSFORMS, Param, Trainable, apply_z,
@@ -28,7 +29,7 @@ from .trainable import (CATEGORICAL, TRAINABLE, TRANSFORMS, Param, Trainable, ap
 from .training import CHECKPOINT, train, training_batch
 
 __all__ = [
-    "CATEGORICAL", "CHECKPOINT", "CONSTRAINABLE", "Constraint", "RISK_MEASURES", "TUNE_FIELDS",
+    "CATEGORICAL", "CHECKPOINT", "EVALUATION_FIELDS", "evaluate_shift", "shift_lines", "CONSTRAINABLE", "Constraint", "RISK_MEASURES", "TUNE_FIELDS",
     "TUNE_KEYS", "constraint_lines", "constraint_report", "cvar", "parse_constraints", "HELDOUT_FIELDS", "HELDOUT_KEYS", "LossAcc", "MIN_CI_SAMPLES",
     "OBJECTIVE_FIELDS", "OBJECTIVE_KEYS", "Param", "SCHEDULES", "TERMS", "TRAINABLE",
     "TRAIN_FIELDS", "TRAIN_KEYS", "TRANSFORMS", "Trainable", "TuneSpec", "_Static", "_weights",

@@ -7,7 +7,7 @@ import sys
 
 from vacjax import provenance
 
-from .heldout import heldout_summary
+from .heldout import heldout_summary, shift_lines
 from .spec import load_spec
 from .study import constraint_lines, run_study
 
@@ -34,6 +34,12 @@ def main(args) -> int:
 
     spec = load_spec(args.spec, tuple(args.set))
     out = outputs.check_dir(args.out)
+    if spec.evaluation is not None:  # said before the work, and again with the results
+        for name, d in spec.evaluation["distributions"].items():
+            if d["same_as_training"]:
+                print(f"vacjax tune: warning: evaluation.distributions.{name} is identical to "
+                      f"the training distribution (same config and [random]); it measures no "
+                      f"shift", file=sys.stderr)
     # the backward pass keeps checkpointed segments as well: at least twice the forward need
     sweep.check_batch_memory("train.batch", spec.train["batch"], spec.cfg, factor=2.0)
     sweep.check_batch_memory("heldout.batch", spec.heldout["batch"], spec.cfg)
@@ -60,6 +66,9 @@ def _main_locked(args, spec) -> int:
     if "evaluation" in ck:
         for line in heldout_summary(ck["evaluation"]):
             print(line, file=sys.stderr)
+        if "shift" in ck["evaluation"]:
+            for line in shift_lines(ck["evaluation"]["shift"]):
+                print(line, file=sys.stderr)
     print(f"wrote {args.out}/gains.toml, config.toml, history.nc, loss.{args.format}"
           f"{', evaluation.json' if 'evaluation' in ck else ''}", file=sys.stderr)
     return 0

@@ -79,6 +79,20 @@ TUNE_FIELDS: dict[str, Field] = {
                      "violation (c − b)/|b|)", gt=0.0),
 }
 TUNE_KEYS = {k: f.default for k, f in TUNE_FIELDS.items()}
+# [evaluation]: held-out *distributions* (vacjax.studies.tune.heldout.evaluate_shift)
+EVALUATION_FIELDS: dict[str, Field] = {
+    "seed": Field("int", 3001, "seed of the held-out instances (distribution j draws "
+                  "randomize.cell_keys(seed, j, i))", min=0),
+    "batch": Field("int", 64, "instances per held-out distribution", min=2),
+    "alpha": Field("float", None, "tail fraction of the reported CVaR (default: tune.alpha)",
+                   gt=0.0, max=1.0, optional=True),
+    "metrics": Field("strs", ("vel_rmse", "chatter_tv", "overspeed_max",
+                              "reachability_violation_frac"), "metrics reported"),
+    "gains": Field("table", {}, "further gain sets beside the paper's and the tuned: name = "
+                   "path of a gains.toml (relative to the spec)"),
+    "distributions": Field("table", {}, "held-out distributions: name = {config = {...}, "
+                           "random = {...}} (config overrides and a [random] table)"),
+}
 OBJECTIVE_KEYS = {k: f.default for k, f in OBJECTIVE_FIELDS.items()}
 TRAIN_KEYS = {k: f.default for k, f in TRAIN_FIELDS.items()}
 HELDOUT_KEYS = {k: f.default for k, f in HELDOUT_FIELDS.items()}
@@ -96,6 +110,7 @@ class TuneSpec:
     text: str  # canonical JSON of the spec (for the resume check)
     tune: dict = dataclasses.field(default_factory=lambda: dict(TUNE_KEYS))
     constraints: tuple = ()
+    evaluation: dict | None = None  # [evaluation]: held-out distributions (not in the digest)
 
     @property
     def digest(self) -> str:
@@ -118,7 +133,8 @@ def load_spec(source: str | os.PathLike | Mapping[str, Any],
             raw = tomllib.loads(path.read_text())
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"tune spec {str(path)!r}: not valid TOML ({e})") from None
-    known = ("scenario", "config", "random", "params", "objective", "train", "heldout", "tune")
+    known = ("scenario", "config", "random", "params", "objective", "train", "heldout", "tune",
+             "evaluation")
     for k in raw:
         if k not in known:
             raise schema.unknown_key(f"tune spec: {k}", raw[k], known, what="top-level key",
@@ -172,9 +188,81 @@ def load_spec(source: str | os.PathLike | Mapping[str, Any],
         raise ConfigError(f"train.duration = {train['duration']!r}: expected a horizon longer "
                           f"than metrics.transient = {cfg['metrics.transient']!r} s")
     tune, constraints = _check_tune(raw.get("tune", {}))
-    text = json.dumps({"spec": raw, "overrides": list(overrides)}, sort_keys=True, default=str)
+    base_dir = pathlib.Path(source).parent if not isinstance(source, Mapping) else pathlib.Path(".")
+    evaluation = _check_evaluation(raw.get("evaluation"), cfg, dist, tune, base_dir)
+    text = json.dumps({"spec": {k: v for k, v in raw.items() if k != "evaluation"},
+                       "overrides": list(overrides)}, sort_keys=True, default=str)
     return TuneSpec(cfg, dist, params, objective, train, heldout, heldout_dist, text, tune,
-                    constraints)
+                    constraints, evaluation)
+
+
+def _check_evaluation(table, cfg, dist, tune, base_dir: pathlib.Path) -> dict | None:
+    """The [evaluation] table: each held-out distribution's config overrides and [random]
+    table validated (one draw each), the extra gain files read, the metrics known. A
+    distribution identical to the training one is kept and flagged (``same_as_training``):
+    it measures nothing a held-out batch of the training distribution would not."""
+    if table is None:
+        return None
+    from vacjax.sim import metrics as met
+
+    ev = schema.check_table("evaluation", table, EVALUATION_FIELDS)
+    if ev["alpha"] is None:
+        ev["alpha"] = tune["alpha"]
+    known = met.applicable(cfg["force.profile"] == "human" or bool(cfg["env.wall"]))
+    for i, m in enumerate(ev["metrics"]):
+        if m not in known:
+            raise ConfigError(f"evaluation.metrics[{i}] = {m!r}: unknown metric; expected one "
+                              f"of {sorted(known)}", key=f"evaluation.metrics[{i}]", value=m,
+                              expected=f"one of {sorted(known)}")
+    if not ev["distributions"]:
+        raise ConfigError("evaluation.distributions = {}: expected at least one held-out "
+                          "distribution (name = {config = {...}, random = {...}})")
+    dists = {}
+    for name, d in ev["distributions"].items():
+        where = f"evaluation.distributions.{name}"
+        if not isinstance(d, Mapping) or set(d) - {"config", "random"}:
+            raise ConfigError(f"{where} = {d!r}: expected a table with 'config' (overrides) "
+                              f"and/or 'random' (a distribution)", key=where, value=d,
+                              expected="{config = {...}, random = {...}}")
+        over = config_lib.flatten(d.get("config", {}))
+        for k in over:
+            if k in ("sim.model", "sim.duration", "sim.dt"):
+                raise ConfigError(f"{where}.config.{k}: changes the program the gains were "
+                                  f"tuned on (axes, horizon or step); expected plant, sensor, "
+                                  f"force, human or surface keys", key=f"{where}.config.{k}")
+        try:
+            cfg_d = cfg.replace(**over)
+        except ConfigError as e:
+            raise ConfigError(f"{where}.config: {e}") from None
+        rnd = dict(d.get("random", dist))
+        randomize.validate(rnd, cfg_d)
+        try:
+            randomize.draw_batch(cfg_d, rnd, randomize.cell_keys(0, 0, np.arange(1)))
+        except ValueError as e:
+            if isinstance(e, ConfigError):
+                raise
+            raise ConfigError(f"{where}.random = {rnd!r}: {e}") from None
+        same = cfg_d.to_dict() == cfg.to_dict() and rnd == dist
+        dists[name] = {"config": over, "random": rnd, "same_as_training": same}
+    ev["distributions"] = dists
+    gains = {}
+    for name, path in ev["gains"].items():
+        if name in ("paper", "tuned"):
+            raise ConfigError(f"evaluation.gains.{name}: the name is taken (paper: the base "
+                              f"config's gains; tuned: this study's); choose another")
+        p = pathlib.Path(path) if isinstance(path, str) else None
+        if p is None:
+            raise ConfigError(f"evaluation.gains.{name} = {path!r}: expected a path")
+        p = p if p.is_absolute() else base_dir / p
+        if not p.exists():
+            raise ConfigError(f"evaluation.gains.{name} = {path!r}: file {str(p)!r} not found",
+                              key=f"evaluation.gains.{name}", value=path,
+                              expected="an existing gains.toml")
+        over = config_lib.load_toml(p)
+        cfg.replace(**over)  # validated against the config
+        gains[name] = {"path": str(p), "overrides": over}
+    ev["gains"] = gains
+    return ev
 
 
 def _check_tune(table) -> tuple[dict, tuple]:

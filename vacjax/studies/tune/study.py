@@ -10,7 +10,7 @@ import pathlib
 
 from vacjax import provenance
 
-from .heldout import evaluate
+from .heldout import evaluate, evaluate_shift
 from .outputs import plot_history, tuned_config, write_gains, write_history
 from .spec import TuneSpec
 from .training import train
@@ -47,6 +47,13 @@ def run_study(spec: TuneSpec, out: str | os.PathLike, *, stop_after=None, progre
                           "normalisers": {k: float(v) for k, v in ck["norms"].items()},
                           "objective": spec.tune["objective"], "alpha": spec.tune["alpha"],
                           "constraints": ck["constraints"]}
+        if spec.evaluation is not None:
+            sets = {"paper": {}, "tuned": over,
+                    **{n: g["overrides"] for n, g in spec.evaluation["gains"].items()}}
+            ev["shift"] = evaluate_shift(spec, sets, progress=progress)
+            ev["shift"]["tuned_objective"] = spec.tune["objective"]
+            ev["shift"]["gain_files"] = {n: g["path"]
+                                         for n, g in spec.evaluation["gains"].items()}
         ev.update(provenance.provenance())
         (out / "evaluation.json").write_text(json.dumps(ev, indent=1, default=str))
         ck["evaluation"] = ev
