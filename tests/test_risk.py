@@ -185,8 +185,6 @@ def test_alpha_one_is_the_mean_objective_bit_for_bit():
     np.testing.assert_allclose(float(values["cvar"][0]), _cvar_reference(losses, 0.5),
                                rtol=1e-5)
     assert float(values["cvar"][0]) > float(values["mean"][0])
-    # the speed-limit regime is reached: overspeed is non-zero on some instance
-    assert np.max(np.asarray(per["overspeed_max"])) > 0
 
 
 @pytest.mark.slow

@@ -17,6 +17,8 @@ def register(sub) -> None:
                    "same spec)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key of the spec's gain set")
+    p.add_argument("--gains", default=None, metavar="FILE",
+                   help="gains TOML layered over the spec's config (instead of its 'gains')")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
 
@@ -27,7 +29,7 @@ def main(args) -> int:
 
     from .spec import load_spec
 
-    spec = load_spec(args.spec, tuple(args.set))
+    spec = load_spec(args.spec, tuple(args.set), gains=args.gains)
     out = outputs.check_dir(args.out)
     sweep.check_batch_memory("certify.batch", spec.certify["batch"], spec.cfg)
     from .report import plan_lines

@@ -92,8 +92,10 @@ def _unit_interval(name: str, v: Any) -> float:
 
 
 def load_spec(source: str | os.PathLike | Mapping[str, Any],
-              overrides: tuple[str, ...] = ()) -> CertifySpec:
-    """Read and validate a certificate spec; every error is a ConfigError raised here."""
+              overrides: tuple[str, ...] = (), gains: str | None = None) -> CertifySpec:
+    """Read and validate a certificate spec; every error is a ConfigError raised here.
+    ``gains``: a gains TOML used instead of the spec's ``gains`` (the command's --gains; a
+    relative path is taken from the working directory)."""
     base_dir = pathlib.Path(".")
     if isinstance(source, Mapping):
         raw = dict(source)
@@ -128,6 +130,8 @@ def load_spec(source: str | os.PathLike | Mapping[str, Any],
     if not modes:
         raise ConfigError(f"[failure] = {raw.get('failure')!r}: no failure mode selected; "
                           f"expected at least one of {list(MODES)}")
+    if gains is not None:
+        raw = {**raw, "gains": str(pathlib.Path(gains).absolute())}
     gains = raw.get("gains")
     gains_file = None
     files: tuple = ()
