@@ -214,3 +214,20 @@ def test_violated_constraint_is_met_by_tuning_and_reported(tmp_path, capsys):
     with xr.open_dataset(out / "history.nc", engine="h5netcdf") as ds:
         assert "constraint_overspeed_max" in ds and "multiplier_overspeed_max" in ds
         assert int(ds["feasible"][0]) == 0
+
+
+def test_constraint_no_instance_can_satisfy_is_said_not_raised():
+    from vacjax.studies.tune import heldout
+
+    cs = risk.parse_constraints(["vel_rmse <= 1e-9", "overspeed_max <= 0.005", "diverged = 0"])
+    m = {"vel_rmse": np.array([4e-4, 5e-4, np.nan]), "overspeed_max": np.array([0.001, 0.002,
+                                                                                   np.nan]),
+         "diverged": np.array([0.0, 0.0, 1.0])}
+    rows = heldout.constraint_check(cs, m)
+    assert rows[0]["none_satisfy"] and not rows[0]["holds"] and rows[0]["satisfied"] == 0
+    # the diverged instance (NaN) meets no threshold: 2 of 3
+    assert rows[1]["satisfied"] == 2 and not rows[1]["holds"] and not rows[1]["none_satisfy"]
+    assert rows[2]["satisfied"] == 2 and rows[2]["worst"] == 1.0
+    lines = heldout.constraint_check_lines({"constraints": {"tuned": rows}})
+    assert "NO instance satisfies it" in lines[0] and "vel_rmse <= 1e-9" in lines[0]
+    assert lines[1].endswith("violated")

@@ -80,8 +80,42 @@ def evaluate(spec: TuneSpec, cfg_tuned: config_lib.Config, progress: bool = True
         result["diverged_frac"][name] = float(np.mean(m["diverged"] > 0))
         result["gains"][name] = {p.key: list(c[p.key]) if p.index else c[p.key]
                                  for p in spec.params}
+        if spec.constraints:
+            result.setdefault("constraints", {})[name] = constraint_check(spec.constraints, m)
     bar.close()
     return result
+
+
+def constraint_check(constraints, metrics: Mapping[str, np.ndarray]) -> list[dict]:
+    """Each constraint on a batch's study metrics (name → (n,) array): the worst and the best
+    instance, how many instances meet it, whether it holds (every instance meets it). A
+    diverged instance (NaN) meets none. ``none_satisfy``: not one instance meets it — a
+    constraint these gains (and perhaps no gains) can satisfy on this distribution."""
+    out = []
+    for c in constraints:
+        v = np.asarray(metrics[c.metric], float)
+        if c.metric != "diverged":
+            v = met.as_failures(c.metric, v)
+        ok = np.array([c.holds(float(x)) for x in v])
+        worst = c.batch_value(v)
+        best = np.min(v) if c.op == "<=" else np.max(v)
+        out.append({"constraint": c.text, "metric": c.metric, "bound": c.bound,
+                    "worst": float(worst), "best": float(best), "n": int(v.size),
+                    "satisfied": int(ok.sum()), "holds": bool(ok.all()),
+                    "none_satisfy": bool(not ok.any())})
+    return out
+
+
+def constraint_check_lines(evaluation: Mapping[str, Any]) -> list[str]:
+    lines = []
+    for name, rows in evaluation.get("constraints", {}).items():
+        for r in rows:
+            state = ("holds" if r["holds"] else
+                     f"NO instance satisfies it (best {r['best']:.4g})" if r["none_satisfy"]
+                     else "violated")
+            lines.append(f"held-out {name}: constraint {r['constraint']}: {r['satisfied']}/"
+                         f"{r['n']} instances meet it, worst {r['worst']:.4g}: {state}")
+    return lines
 
 
 MIN_CI_SAMPLES = 30  # below this a percentile-bootstrap 95 % CI is too narrow to trust
@@ -111,6 +145,7 @@ def heldout_summary(evaluation: Mapping[str, Any],
         lines.append(f"held-out {lab.text}: paper {text(a)} → tuned {text(b)}  (mean [95 % CI], "
                      f"n = {b['n']})")
         small += [r["n"] for r in (a, b) if r["n"] < MIN_CI_SAMPLES]
+    lines += constraint_check_lines(evaluation)
     if small:
         lines.append(f"warning: the 95 % CIs rest on {min(small)} finite samples (< "
                      f"{MIN_CI_SAMPLES}); a bootstrap CI that small is too narrow to trust — "
