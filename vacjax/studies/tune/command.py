@@ -7,9 +7,9 @@ import sys
 
 from vacjax import provenance
 
-from .heldout import heldout_summary
+from .heldout import heldout_summary, shift_lines
 from .spec import load_spec
-from .study import run_study
+from .study import constraint_lines, run_study
 
 
 def register(sub) -> None:
@@ -34,6 +34,12 @@ def main(args) -> int:
 
     spec = load_spec(args.spec, tuple(args.set))
     out = outputs.check_dir(args.out)
+    if spec.evaluation is not None:  # said before the work, and again with the results
+        for name, d in spec.evaluation["distributions"].items():
+            if d["same_as_training"]:
+                print(f"vacjax tune: warning: evaluation.distributions.{name} is identical to "
+                      f"the training distribution (same config and [random]); it measures no "
+                      f"shift", file=sys.stderr)
     # the backward pass keeps checkpointed segments as well: at least twice the forward need
     sweep.check_batch_memory("train.batch", spec.train["batch"], spec.cfg, factor=2.0)
     sweep.check_batch_memory("heldout.batch", spec.heldout["batch"], spec.cfg)
@@ -42,15 +48,27 @@ def main(args) -> int:
 
 
 def _main_locked(args, spec) -> int:
+    risk = spec.tune["objective"]
+    if risk == "cvar":
+        risk = f"CVaR over the worst {spec.tune['alpha']:g} of the batch"
+    print(f"vacjax tune: objective {risk}"
+          + (f", constraints {', '.join(c.text for c in spec.constraints)} (augmented "
+             f"Lagrangian, ρ = {spec.tune['penalty']:g})" if spec.constraints else ""),
+          file=sys.stderr)
     print(f"vacjax tune: {len(spec.params)} trainable keys "
           f"({', '.join(p.key for p in spec.params)}), batch {spec.train['batch']}, "
           f"{spec.cfg['sim.duration']} s horizon, {spec.train['steps']} steps on "
           f"{provenance.device()}", file=sys.stderr)
     ck = run_study(spec, args.out, progress=not args.no_progress,
                    evaluate_heldout=not args.no_eval, fmt=args.format)
+    for line in constraint_lines(ck.get("constraints", [])):
+        print(line, file=sys.stderr)
     if "evaluation" in ck:
         for line in heldout_summary(ck["evaluation"]):
             print(line, file=sys.stderr)
+        if "shift" in ck["evaluation"]:
+            for line in shift_lines(ck["evaluation"]["shift"]):
+                print(line, file=sys.stderr)
     print(f"wrote {args.out}/gains.toml, config.toml, history.nc, loss.{args.format}"
           f"{', evaluation.json' if 'evaluation' in ck else ''}", file=sys.stderr)
     return 0
