@@ -216,14 +216,19 @@ def _numpy_stat(v: np.ndarray, stat: str, higher_is_better: bool) -> float:
     big = 1e300
     w = np.where(np.isnan(v), -big if higher_is_better else big, v.astype(float))
     if stat.startswith("frac_gt:"):
-        return float(np.mean(np.where(np.isnan(v), True, v > float(stat[8:]))))
+        return float(np.mean(w > float(stat[8:])))
+    if stat.startswith("frac_lt:"):
+        return float(np.mean(w < float(stat[8:])))
+    if stat in ("min", "max") and np.isnan(v).any():  # one failure makes the extreme a failure
+        return -np.inf if higher_is_better else np.inf
     out = {"mean": np.mean, "median": np.median, "max": np.max, "min": np.min,
            "p95": lambda a: np.percentile(a, 95)}[stat](w)
     return float(np.inf if out > 1e299 else -np.inf if out < -1e299 else out)
 
 
 @pytest.mark.parametrize("metric", ["vel_rmse", "in_layer_frac"])
-@pytest.mark.parametrize("stat", ["mean", "median", "p95", "max", "min", "frac_gt:0.5"])
+@pytest.mark.parametrize("stat", ["mean", "median", "p95", "max", "min", "frac_gt:0.5",
+                                  "frac_lt:0.5"])
 def test_every_statistic_treats_diverged_as_failure(failing, metric, stat):
     path, spec = failing
     ds = hm._open(str(path))
@@ -239,9 +244,15 @@ def test_every_statistic_treats_diverged_as_failure(failing, metric, stat):
         else:
             assert z[cell] == expected, (cell, stat, z[cell])
     assert n_div[ALL_DIVERGED] == spec.instances and n_div[MIXED] == len(MIXED_DIVERGED)
-    # the all-diverged cell is the worst of the grid by every statistic
-    worst = np.nanmin(z) if higher and not stat.startswith("frac") else np.nanmax(z)
+    # the all-diverged cell is the worst of the grid by every statistic, in the direction of
+    # the metric and of the statistic (a fraction below T is bad for an error metric's frac_lt
+    # only in that it is small)
+    higher_worse = (not higher) != stat.startswith("frac_lt")
+    worst, best = (np.nanmax(z), np.nanmin(z)) if higher_worse else (np.nanmin(z), np.nanmax(z))
     assert z[ALL_DIVERGED] == worst
+    if stat in ("min", "max", "mean"):  # one divergence makes these the worst too
+        assert z[MIXED] == worst
+    assert z[MIXED] != best or np.all(z == best)
 
 
 def test_all_diverged_cell_is_drawn_worst_and_reported(failing, tmp_path, capsys):
@@ -320,3 +331,43 @@ def test_annotations_fit_their_cells_and_labels_do_not_overlap(tmp_path, monkeyp
     else:  # parallel slanted lines: one column apart, their gap across the text is Δx·sin θ
         gap = drawn["column_px"] * np.sin(np.radians(drawn["rotation"]))
         assert gap >= drawn["line_px"], (gap, drawn["line_px"])
+
+
+def test_fraction_of_healthier_cell_beats_a_cell_with_divergences(failing):
+    """frac_gt on a higher-is-better metric: a diverged instance is not a success (it used to
+    count as one, so a cell with divergences showed a larger fraction than a healthy one)."""
+    v = np.array([[0.9] * 7 + [np.nan], [0.9] * 5 + [0.1] * 3])
+    done = np.ones(v.shape, bool)
+    in_layer = hm.reduce_stat(v, done, "frac_gt:0.5", "in_layer_frac")
+    np.testing.assert_allclose(in_layer, [7 / 8, 5 / 8])
+    np.testing.assert_allclose(hm.reduce_stat(v, done, "frac_lt:0.5", "in_layer_frac"),
+                               [1 / 8, 3 / 8])
+    # on an error metric the diverged instance exceeds every threshold
+    np.testing.assert_allclose(hm.reduce_stat(v, done, "frac_gt:0.5", "vel_rmse"), [8 / 8, 5 / 8])
+    np.testing.assert_allclose(hm.reduce_stat(v, done, "frac_lt:0.5", "vel_rmse"), [0, 3 / 8])
+    for stat in ("min", "max"):
+        assert hm.reduce_stat(v, done, stat, "vel_rmse")[0] == np.inf
+        assert hm.reduce_stat(v, done, stat, "in_layer_frac")[0] == -np.inf
+
+
+@pytest.mark.parametrize("bad", ["frac_gt:nan", "frac_gt:inf", "frac_lt:", "frac_gt", "p50"])
+def test_stat_threshold_must_be_a_finite_number(bad):
+    with pytest.raises(hm.HeatmapError, match="--stat"):
+        hm.parse_stat(bad)
+
+
+def test_report_prints_fractions_as_fractions(failing, capsys):
+    path, spec = failing
+    hm.report(str(path), metrics=["vel_rmse"], stat="frac_gt:0.5")
+    out = capsys.readouterr().out
+    row = next(r for r in out.splitlines() if r.startswith("0 ") and "paper" in r
+               and "phi=0.03" in r)
+    # the all-diverged cell: every instance exceeds, a fraction of 1 (not 1000 mm/s)
+    assert float(row.split()[-3]) == 1.0, row
+    assert "frac_gt:0.5/p95 [1/mm/s]" in out
+
+
+def test_report_refuses_the_internal_completion_mask(failing):
+    path, _ = failing
+    with pytest.raises(hm.HeatmapError, match="_finished"):
+        hm.report(str(path), metrics=["_finished"])

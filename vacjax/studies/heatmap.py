@@ -7,11 +7,14 @@ with ``--pool`` (then a cell's statistic is over instances × the pooled axes' v
 which any instance diverged are hatched; cells with no finished instance are grey.
 
 Statistics over a cell's sample: ``mean``, ``median``, ``p95``, ``max``, ``min``, and
-``frac_gt:T`` — the fraction of finished instances whose value exceeds T. A diverged instance
-has NaN metrics (:mod:`vacjax.sim.metrics`); every statistic counts a non-finite value (a
-diverged instance, a ``reach_time`` that never came) as the worst value of its metric (+inf;
-−inf where higher is better), and ``frac_gt`` as exceeding, so a failure can only make a cell
-look worse. The heatmap colours an infinite statistic with the worst end of the colour scale,
+``frac_gt:T`` / ``frac_lt:T`` — the fraction of finished instances whose value exceeds / falls
+below T. A diverged instance has NaN metrics (:mod:`vacjax.sim.metrics`); every statistic counts
+a non-finite value (a diverged instance, a ``reach_time`` that never came) as the worst value of
+its metric (+inf; −inf where higher is better), so a failure can only make a cell look worse:
+``frac_gt``/``frac_lt`` compare that worst value with T (a diverged instance exceeds T on an
+error metric and falls short of it on a higher-is-better one), and ``min``/``max`` of a cell
+with a failure are the failure value (an extreme that picks the one best instance would hide
+it). The heatmap colours an infinite statistic with the worst end of the colour scale,
 hatched; ``report`` writes it as ``inf`` and gives each cell's diverged fraction.
 """
 
@@ -29,7 +32,8 @@ from vacjax.setup import config as config_lib
 from vacjax.setup.config import ConfigError
 from vacjax.studies import labels
 
-STATS = ("mean", "median", "p95", "max", "min", "frac_gt:T")
+STATS = ("mean", "median", "p95", "max", "min", "frac_gt:T", "frac_lt:T")
+FRACTIONS = ("frac_gt", "frac_lt")
 REPORT_METRICS = ("vel_rmse", "chatter_tv", "chatter_hf", "in_layer_frac",
                   "reachability_violation_frac", "gain_conservatism")
 
@@ -77,6 +81,12 @@ def _open(store: str, verify: bool = True):
 FINISHED = "_finished"
 
 
+def metric_names(ds) -> list[str]:
+    """The metrics of a store (its data variables, less the completion mask :func:`_open`
+    adds)."""
+    return sorted(str(v) for v in ds.data_vars if v != FINISHED)
+
+
 def _grid_dims(ds) -> list[str]:
     return [d for d in ds["diverged"].dims if d != "instance"]
 
@@ -97,15 +107,27 @@ def _match(ds, dim: str, text: str):
 
 
 def parse_stat(stat: str):
-    """``(name, threshold)``; raises on an unknown statistic."""
-    if stat.startswith("frac_gt:"):
+    """``(name, threshold)``; raises on an unknown statistic or a threshold that is not a
+    finite number."""
+    name, sep, rest = stat.partition(":")
+    if name in FRACTIONS:
         try:
-            return "frac_gt", float(stat.split(":", 1)[1])
+            thr = float(rest) if sep else math.nan
         except ValueError:
-            raise HeatmapError(f"--stat {stat!r}: expected frac_gt:NUMBER") from None
+            thr = math.nan
+        if not math.isfinite(thr):
+            raise HeatmapError(f"--stat {stat!r}: expected {name}:NUMBER with a finite number "
+                               f"(e.g. {name}:0.05)")
+        return name, thr
     if stat not in ("mean", "median", "p95", "max", "min"):
         raise HeatmapError(f"--stat {stat!r}: expected one of {list(STATS)}")
     return stat, None
+
+
+def is_fraction(stat: str) -> bool:
+    """Whether ``stat`` is a fraction of instances (``frac_gt:T``, ``frac_lt:T``): a number in
+    [0, 1] that is printed as it is, not in the metric's reading unit."""
+    return stat.partition(":")[0] in FRACTIONS
 
 
 def quantile(v: np.ndarray, q: float) -> np.ndarray:
@@ -134,21 +156,28 @@ def reduce_stat(values: np.ndarray, done: np.ndarray, stat: str,
     A computed sample that is not finite — every metric of a diverged instance, a reach_time
     that never came — counts as the metric's worst value (``metrics.failure_value``: +inf, or
     −inf where higher is better), so a failure can only make a statistic worse: a mean over a
-    cell with a diverged instance is ±inf, a median once half diverged. ``frac_gt:T`` counts it
-    as exceeding T. ``diverge_time`` (NaN: did not diverge) is taken over the diverged only."""
+    cell with a diverged instance is ±inf, a median once half diverged, ``min`` and ``max`` as
+    soon as one did. ``frac_gt:T``/``frac_lt:T`` compare the worst value with T: a diverged
+    instance exceeds any T on an error metric and falls below it on a higher-is-better one.
+    ``diverge_time`` (NaN: did not diverge) and the optional metrics are taken over their
+    finite samples only."""
     from vacjax.sim import metrics as met
 
     name, thr = parse_stat(stat)
     v = np.where(done, values, np.nan).astype(float)
     n_done = done.sum(-1)
     finite = np.isfinite(v)
-    if name == "frac_gt":
-        hit = np.where(finite, v > thr, True) & done
-        return np.where(n_done > 0, hit.sum(-1) / np.maximum(n_done, 1), np.nan)
-    if metric in met.FAILURE_FIELDS or metric in met.OPTIONAL_FIELDS:
+    optional = metric in met.FAILURE_FIELDS or metric in met.OPTIONAL_FIELDS
+    if optional:
         v = np.where(finite, v, np.nan)
     else:
         v = np.where(done & ~finite, met.failure_value(metric or ""), v)
+    if name in FRACTIONS:
+        counted = done & ~np.isnan(v)
+        with np.errstate(invalid="ignore"):
+            hit = (v > thr if name == "frac_gt" else v < thr) & counted
+        n = counted.sum(-1)
+        return np.where(n > 0, hit.sum(-1) / np.maximum(n, 1), np.nan)
     import warnings
 
     with warnings.catch_warnings(), np.errstate(all="ignore"):
@@ -159,14 +188,17 @@ def reduce_stat(values: np.ndarray, done: np.ndarray, stat: str,
             out = quantile(v, 0.95)
         else:
             out = {"mean": np.nanmean, "max": np.nanmax, "min": np.nanmin}[name](v, axis=-1)
+            if not optional:  # an extreme of a sample holding a failure is that failure
+                failed = np.any(done & ~finite, axis=-1)
+                out = np.where(failed, met.failure_value(metric or ""), out)
     return np.where(n_done > 0, out, np.nan)
 
 
 def cell_table(ds, metric: str, dims: Sequence[str], sel: Sequence[str] = (), pool: bool = False):
     """(stat-ready values of shape (*dims, S), done mask, diverged counts (*dims), coords)."""
-    if metric not in ds.data_vars:
-        raise HeatmapError(f"--metric {metric!r}: not in the store; expected one of "
-                           f"{sorted(ds.data_vars)}")
+    if metric not in metric_names(ds):
+        raise HeatmapError(f"--metric {metric!r}: not a metric of the store; expected one of "
+                           f"{metric_names(ds)}")
     grid = _grid_dims(ds)
     for d in dims:
         if d not in grid:
@@ -449,9 +481,9 @@ def report(store: str, metrics: Sequence[str] | None = None, stat: str = "mean",
     grid = _grid_dims(ds)
     names = list(metrics) if metrics else [m for m in REPORT_METRICS if m in ds.data_vars]
     for m in names:
-        if m not in ds.data_vars:
-            raise HeatmapError(f"--metrics {m!r}: not in the store; expected some of "
-                               f"{sorted(ds.data_vars)}")
+        if m not in metric_names(ds):
+            raise HeatmapError(f"--metrics {m!r}: not a metric of the store; expected some of "
+                               f"{metric_names(ds)}")
     n_inst = ds.sizes["instance"]
     print(f"{ds.attrs.get('title', store)}  (spec {ds.attrs.get('spec_hash', '?')}, "
           f"seed {ds.attrs.get('seed', '?')}, device {ds.attrs.get('device', '?')})", file=file)
@@ -475,12 +507,15 @@ def report(store: str, metrics: Sequence[str] | None = None, stat: str = "mean",
         lab = labels.metric(m)
         v, dn = tables[m]
         vals = []
+        frac = is_fraction(stat)
         for idx in cells:
             a = reduce_stat(v[idx][None], dn[idx][None], stat, m)[0]
             b = reduce_stat(v[idx][None], dn[idx][None], "p95", m)[0]
-            vals.append(f"{_fmt_scaled(lab, a)} / {_fmt_scaled(lab, b)}")
+            # a fraction of instances is a plain number in [0, 1], not in the metric's unit
+            vals.append(f"{labels.fmt(a) if frac else _fmt_scaled(lab, a)} / "
+                        f"{_fmt_scaled(lab, b)}")
         unit = lab.shown_units if lab.shown_units not in ("", "1") else "1"
-        cols.append(((lab.short or m, f"{stat}/p95 [{unit}]"), vals))
+        cols.append(((lab.short or m, f"{stat}/p95 [{'1/' if frac else ''}{unit}]"), vals))
 
     def widths(heads, rows):
         return [max(len(h[0]), len(h[1]), *(len(r[k]) for r in rows)) for k, h in
@@ -517,7 +552,8 @@ def register(sub) -> None:
     p.add_argument("--x", required=True, help="grid axis on the horizontal")
     p.add_argument("--y", required=True, help="grid axis on the vertical")
     p.add_argument("--metric", required=True, help="metric name (vacjax.sim.metrics.METRIC_NAMES)")
-    p.add_argument("--stat", default="mean", help="mean | median | p95 | max | min | frac_gt:T")
+    p.add_argument("--stat", default="mean",
+                   help="mean | median | p95 | max | min | frac_gt:T | frac_lt:T")
     p.add_argument("--facet", default=None, help="grid axis drawn as small multiples")
     p.add_argument("--sel", action="append", default=[], metavar="AXIS=VALUE",
                    help="fix another grid axis at one value (repeatable)")
@@ -543,7 +579,8 @@ def register(sub) -> None:
     r.add_argument("store", help="sweep Zarr store")
     r.add_argument("--metrics", default=None, help="comma-separated metrics (default: the "
                                                     "study metrics present)")
-    r.add_argument("--stat", default="mean", help="mean | median | p95 | max | min | frac_gt:T")
+    r.add_argument("--stat", default="mean",
+                   help="mean | median | p95 | max | min | frac_gt:T | frac_lt:T")
     r.add_argument("--no-verify", action="store_true",
                    help="read the store without checking its chunks against their checksums")
     r.set_defaults(func=main_report)

@@ -194,13 +194,14 @@ def config_key(key: str | None, fallback: str = "") -> Label:
 
 
 def statistic(stat: str, name: str) -> Label:
-    """The label of ``stat`` (mean, median, p95, max, min, frac_gt:T) of a metric."""
+    """The label of ``stat`` (mean, median, p95, max, min, frac_gt:T, frac_lt:T) of a metric."""
     lab = metric(name)
-    if stat.startswith("frac_gt:"):
+    if stat.startswith(("frac_gt:", "frac_lt:")):
         thr = float(stat.split(":", 1)[1])
         unit = f" {lab.shown_units}" if lab.shown_units not in ("", "1") else ""
         shown = lab.format(thr) + unit
-        return Label(f"fraction with {lab.text} > {shown}", "1", **_PCT)
+        op = ">" if stat.startswith("frac_gt:") else "<"
+        return Label(f"fraction with {lab.text} {op} {shown}", "1", **_PCT)
     words = {"mean": "mean", "median": "median", "p95": "95th pct. of", "max": "max of",
              "min": "min of"}.get(stat, stat)
     return dataclasses.replace(lab, text=f"{words} {lab.text}")
