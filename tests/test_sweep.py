@@ -157,6 +157,27 @@ metrics.transient = 0.1
          "controller.phi = -1.0: expected a value > 0.0"),
         ('[axes]\n"controller.bound" = ["paper", "guess"]\n', "controller.bound = 'guess'"),
         ('[grid]\nx = 1\n', "[grid]: unknown section"),
+        # a variant axis that sets a key another axis sweeps: the cells labelled 0.5 and 1 of
+        # the first axis would both have run at 3
+        ('[axes]\n"plant.mass_error_scale" = [0.5, 1.0]\nmodel = [\n'
+         '  { label = "heavy", "plant.mass_error_scale" = 3.0 },\n'
+         '  { label = "light", "controller.phi" = 0.05 },\n]\n',
+         "axes.model: sets 'plant.mass_error_scale', which axis 'plant.mass_error_scale' also"),
+        ('[axes]\na = [{ label = "x", "controller.phi" = 0.1 }]\n'
+         'b = [{ label = "y", "controller.phi" = 0.2 }]\n', "axes.b: sets 'controller.phi'"),
+        ('[axes]\ninstance = [{ label = "x", "controller.phi" = 0.1 }]\n',
+         "axes.instance: 'instance' is a name the store uses"),
+        ('[axes]\ndiverged = [{ label = "x", "controller.phi" = 0.1 }]\n',
+         "axes.diverged: 'diverged' is a name the store uses"),
+        ('[axes]\nvel_rmse = [{ label = "x", "controller.phi" = 0.1 }]\n',
+         "axes.vel_rmse: 'vel_rmse' is a name the store uses"),
+        ('[axes]\n_done = [{ label = "x", "controller.phi" = 0.1 }]\n', "axes._done: '_done'"),
+        ('[axes]\n".zattrs" = [{ label = "x", "controller.phi" = 0.1 }]\n',
+         "axes..zattrs: '.zattrs' cannot name a store dimension"),
+        ('[axes]\n".." = [{ label = "x", "controller.phi" = 0.1 }]\n',
+         "axes...: '..' cannot name a store dimension"),
+        ('[axes]\n"a/b" = [{ label = "x", "controller.phi" = 0.1 }]\n',
+         "axes.a/b: 'a/b' cannot name a store dimension"),
     ],
 )
 def test_bad_spec_fails_before_any_work(tmp_path, extra, message):
@@ -309,3 +330,19 @@ def test_a_subset_of_metrics_matches_the_full_program():
     assert set(few) == set(names)
     for k in names:
         np.testing.assert_allclose(np.asarray(few[k]), np.asarray(full[k]), rtol=ROUNDING_RTOL)
+
+
+def test_an_axis_that_a_set_also_sets_is_refused(tmp_path):
+    """``--set controller.phi=...`` on a spec sweeping controller.phi would have been overridden
+    by the axis in every cell: refused, nothing written."""
+    from vacjax import cli
+
+    path = _write(tmp_path, BASE + '[axes]\n"controller.phi" = [0.02, 0.05]\n')
+    with pytest.raises(sweep.SweepError, match=r"--set controller.phi=\.\.\.: axis "
+                                               r"'controller.phi' sweeps"):
+        sweep.load_spec(path, overrides=["controller.phi=0.1"])
+    store = tmp_path / "never.zarr"
+    assert cli.main(["--no-cache", "sweep", str(path), "--out", str(store),
+                     "--set", "controller.phi=0.1"]) == 2
+    assert not store.exists()
+    sweep.load_spec(path, overrides=["controller.lam=125"])  # a key no axis sets is fine

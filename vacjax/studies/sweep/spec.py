@@ -160,10 +160,52 @@ def _coord_value(key: str, v: Any):
     return json.dumps(v)  # a list value: labelled by its text
 
 
+# Names a store already uses for its own dimensions, variables and files: an axis of that name
+# would overwrite one of them (or leave an unreadable store).
+STORE_NAMES = frozenset({"instance", "row", "_done", "_finished"})
+
+
+def check_axis_name(name: str) -> None:
+    """Refuse an axis name the store cannot hold as a dimension of its own: a metric or store
+    variable, a hidden or internal name (``.zattrs``, ``_done``), a path (``a/b``, ``..``)."""
+    where = f"axes.{name}"
+    reserved = STORE_NAMES | set(met.METRIC_NAMES) | set(met.ROW_METRIC_NAMES)
+    if name in reserved:
+        raise SweepError(f"{where}: {name!r} is a name the store uses for its own data "
+                         f"(instance, row, the metrics, _done); expected another axis name")
+    if (not name or name.startswith((".", "_")) or any(c in name for c in "/\\")
+            or not name.isprintable()):
+        raise SweepError(f"{where}: {name!r} cannot name a store dimension; expected a name "
+                         f"without '/' or a backslash, not starting with '.' or '_'")
+
+
+def axis_keys(axis: "Axis") -> set[str]:
+    """The configuration keys an axis sets (its key, or every key of its variants)."""
+    return {k for o in axis.overrides for k in o}
+
+
+def _check_axis_conflicts(axes: Sequence["Axis"], set_keys: Sequence[str]) -> None:
+    """Two axes that set one key would label cells with values they did not run at (the later
+    axis wins), as would an axis whose key a ``--set`` also sets: refused."""
+    for i, a in enumerate(axes):
+        for b in axes[i + 1:]:
+            both = sorted(axis_keys(a) & axis_keys(b))
+            if both:
+                raise SweepError(
+                    f"axes.{b.name}: sets {both[0]!r}, which axis {a.name!r} also sets; each key "
+                    f"may be swept by one axis only (merge them into one variant axis)")
+        for k in set_keys:
+            if k in axis_keys(a):
+                raise SweepError(
+                    f"--set {k}=...: axis {a.name!r} sweeps {k!r}; expected a --set of a key "
+                    f"no axis sets (change the axis in the spec instead)")
+
+
 def _parse_axis(name: str, values: Any) -> Axis:
     """One ``[axes]`` entry → :class:`Axis` (values of each cell checked later, when every
     cell's config is resolved)."""
     where = f"axes.{name}"
+    check_axis_name(name)
     if not isinstance(values, list) or not values:
         raise SweepError(f"{where} = {values!r}: expected a list of values" if values != [] else
                          f"{where} = []: empty axis; expected at least one value")
@@ -227,9 +269,11 @@ def parse_spec(tree: Mapping[str, Any], source: str = "", name: str = "sweep",
         metrics = metrics + ("diverged",)
     scenario = sw.get("scenario")
     base = config_lib.flatten(dict(tree.get("config", {})))
+    set_keys = []
     for text in overrides:
         k, v = config_lib.parse_override(text)
         base[k] = v
+        set_keys.append(k)
     if "seed" in base:
         raise SweepError("config.seed: set the seed in [sweep] (seed = ...), not in [config]")
     dist = dict(tree.get("random", {}))
@@ -240,6 +284,7 @@ def parse_spec(tree: Mapping[str, Any], source: str = "", name: str = "sweep",
     names = [a.name for a in axes]
     if len(set(names)) != len(names):
         raise SweepError(f"axes: duplicate axis names {names}")
+    _check_axis_conflicts(axes, set_keys)
     spec = Spec(
         name=str(sw["name"] or name), description=sw["description"],
         scenario=scenario, instances=instances, seed=seed, chunk=chunk, metrics=metrics,
