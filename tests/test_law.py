@@ -242,10 +242,12 @@ label = "admittance-ct"
 "controller.law" = "admittance-ct"
 ''')
     out = tmp_path / "out"
+    report = tmp_path / "not" / "yet" / "REPORT.md"  # a missing directory is created
     args = argparse.Namespace(spec=str(spec), out=str(out), instances=None, set=[], chunk=None,
-                              report=None, figures=None, tuned_run=[], no_progress=True)
+                              report=str(report), figures=None, tuned_run=[], no_progress=True)
     assert compare.main(args) == 0
-    text = (out / "REPORT.md").read_text()
+    text = report.read_text()
+    assert sorted(p.name for p in out.iterdir()) == ["admittance-ct.zarr", "smc.zarr"]
     for metric in ("vel_rmse", "chatter_tv"):
         a = np.asarray(zarr.open_group(str(out / "admittance-ct.zarr"), mode="r")[metric])
         b = np.asarray(zarr.open_group(str(out / "smc.zarr"), mode="r")[metric])

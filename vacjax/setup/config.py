@@ -400,14 +400,7 @@ def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def load_toml(path: str | pathlib.Path) -> dict[str, Any]:
-    path = pathlib.Path(path)
-    if not path.exists():
-        raise ConfigError(f"--config {str(path)!r}: file not found")
-    try:
-        with path.open("rb") as f:
-            return flatten(tomllib.load(f))
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"--config {str(path)!r}: not valid TOML ({e})") from None
+    return flatten(schema.read_toml(path, "--config")[1])
 
 
 def parse_override(text: str) -> tuple[str, Any]:

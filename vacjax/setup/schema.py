@@ -261,6 +261,52 @@ def check_table(name: str, table: Any, fields: Mapping[str, Field], *, what: str
     return out
 
 
+# A TOML input larger than this is not a hand-written configuration or spec (refused before it
+# is read whole).
+TOML_MAX_BYTES = 16 * 2**20
+
+
+def read_toml(path: Any, key: str) -> tuple[str, dict[str, Any]]:
+    """``(text, parsed table)`` of a TOML file named by ``key`` (``--config``, ``sweep spec``
+    …): refused with one line if it is missing, a directory, larger than
+    :data:`TOML_MAX_BYTES`, not UTF-8 text (a binary file) or not valid TOML."""
+    import os
+    import pathlib
+    import tomllib
+
+    p = pathlib.Path(path)
+    shown = repr(str(p))
+    if not p.exists():
+        raise ConfigError(f"{key} {shown}: file not found", key=key, value=str(p),
+                          expected="an existing TOML file")
+    if not p.is_file():
+        raise ConfigError(f"{key} {shown}: is a directory or not a regular file; expected a "
+                          f"TOML file", key=key, value=str(p), expected="a TOML file")
+    if not os.access(p, os.R_OK):
+        raise ConfigError(f"{key} {shown}: not readable by this user; expected a readable "
+                          f"TOML file", key=key, value=str(p), expected="a readable TOML file")
+    size = p.stat().st_size
+    if size > TOML_MAX_BYTES:
+        raise ConfigError(f"{key} {shown}: {size / 2**20:.3g} MB; expected a TOML file of at "
+                          f"most {TOML_MAX_BYTES / 2**20:.0f} MB", key=key, value=str(p),
+                          expected="a small TOML file")
+    data = p.read_bytes()
+    try:
+        text = data.decode("utf-8")
+        if "\0" in text:
+            raise UnicodeDecodeError("utf-8", data, text.index("\0"), text.index("\0") + 1,
+                                     "NUL byte")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{key} {shown}: not UTF-8 text (byte {e.start}); expected a TOML "
+                          f"file, not a binary one", key=key, value=str(p),
+                          expected="a TOML text file") from None
+    try:
+        return text, tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{key} {shown}: not valid TOML ({e})", key=key, value=str(p),
+                          expected="valid TOML") from None
+
+
 def table_markdown(fields: Mapping[str, Field], prefix: str = "") -> list[str]:
     """Markdown table rows (key, default, units, meaning) of a table's fields."""
     rows = ["| key | default | units | meaning |", "|---|---|---|---|"]

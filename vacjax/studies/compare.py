@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import pathlib
 import sys
-import tomllib
 from typing import Sequence
 
 import numpy as np
@@ -40,21 +39,54 @@ from vacjax.studies.sweep import SweepError
 CONFIDENCE = 0.95
 
 
+def _compare_fields():
+    from vacjax.setup.schema import Field
+    from vacjax.sim import metrics as met
+
+    return {
+        "baseline": Field("str", None, "the law every other law is compared against (default: "
+                                       "the first)", optional=True),
+        "metrics": Field("strs", ("vel_rmse", "chatter_tv"), "metrics compared, cell by cell",
+                         choices=met.METRIC_NAMES, min_len=1),
+        "bootstrap": Field("int", 9999, "bootstrap resamples of each paired CI", min=100),
+        "law": Field("table", None, "the laws: tables with a label and config overrides",
+                     optional=True),
+    }
+
+
 def load(path: str, instances: int | None = None, overrides: Sequence[str] = ()):
-    """(baseline label, {label: sweep Spec}, compare table) of a comparison spec."""
+    """(baseline label, {label: sweep Spec}, compare table) of a comparison spec, validated
+    before any work: the ``[compare]`` keys, each law's label (it names a store and figures, so
+    it must be a plain file name) and config, and the compared metrics against the stores'."""
+    from vacjax import outputs
+    from vacjax.setup import schema
+    from vacjax.setup.config import ConfigError
+
     path = pathlib.Path(path)
-    if not path.exists():
-        raise SweepError(f"comparison spec {str(path)!r}: file not found")
-    text = path.read_text()
-    tree = tomllib.loads(text)
-    cmp = dict(tree.pop("compare", {}))
-    laws = cmp.get("law", [])
-    if not laws or not all(isinstance(l, dict) and "label" in l for l in laws):
+    try:
+        text, tree = schema.read_toml(path, "comparison spec")
+        raw = tree.pop("compare", None)
+        if raw is None:
+            raise SweepError(f"comparison spec {str(path)!r}: no [compare] table; expected "
+                             f"[compare] with [[compare.law]] entries")
+        laws = raw.get("law", []) if isinstance(raw, dict) else None
+        cmp = schema.check_table("compare", {k: v for k, v in dict(raw).items() if k != "law"},
+                                 _compare_fields()) if isinstance(raw, dict) else None
+    except SweepError:
+        raise
+    except ConfigError as e:
+        raise SweepError(str(e)) from None
+    if cmp is None:
+        raise SweepError(f"compare = {raw!r}: expected a table")
+    if (not isinstance(laws, list) or not laws
+            or not all(isinstance(l, dict) and isinstance(l.get("label"), str) for l in laws)):
         raise SweepError(f"compare.law = {laws!r}: expected a list of tables with a label")
     labels = [l["label"] for l in laws]
+    for i, label in enumerate(labels):
+        outputs.safe_name(label, f"compare.law[{i}].label")
     if len(set(labels)) != len(labels):
         raise SweepError(f"compare.law labels = {labels!r}: expected distinct labels")
-    base = cmp.get("baseline", labels[0])
+    base = cmp["baseline"] if cmp["baseline"] is not None else labels[0]
     if base not in labels:
         raise SweepError(f"compare.baseline = {base!r}: expected one of {labels}")
     if instances is not None:
@@ -71,6 +103,13 @@ def load(path: str, instances: int | None = None, overrides: Sequence[str] = ())
     shapes = {l: s.shape for l, s in specs.items()}
     if len(set(shapes.values())) != 1:
         raise SweepError(f"compare: the laws' grids differ ({shapes}); a law may not add axes")
+    for m in cmp["metrics"]:
+        for label, spec in specs.items():
+            if m not in spec.metrics:
+                raise SweepError(f"compare.metrics = {list(cmp['metrics'])!r}: {m!r} is not "
+                                 f"stored by law {label!r}; expected some of "
+                                 f"{[x for x in spec.metrics if x != 'diverged']}")
+    cmp["law"] = laws
     return base, specs, cmp
 
 
@@ -170,22 +209,34 @@ def report(out: pathlib.Path, base: str, labels: Sequence[str], metrics: Sequenc
 def tuned_table(runs: dict[str, str], metrics: Sequence[str] = ("vel_rmse", "chatter_tv")) -> str:
     """One Markdown row per law from ``vacjax tune`` output directories (their
     ``evaluation.json``): the tuned gains and the held-out metrics (mean [95 % CI]) at the
-    configured and at the tuned gains, on the tuning spec's held-out instances."""
+    configured and at the tuned gains, on the tuning spec's held-out instances. A run whose
+    evaluation is missing or lacks these fields is refused naming it."""
     import json
 
     head = "| law | tuned gains | " + " | ".join(
         f"{m} configured → tuned" for m in metrics) + " | diverged configured → tuned | n |"
     lines = [head, "|" + "---|" * (len(metrics) + 4)]
     for label, d in runs.items():
-        ev = json.loads((pathlib.Path(d) / "evaluation.json").read_text())
-        gains = "; ".join(f"{k.split('.')[-1]} = " + ", ".join(f"{x:.3g}" for x in np.atleast_1d(v))
-                          for k, v in ev["gains"]["tuned"].items())
-        cells = []
-        for m in list(metrics) + ["diverged"]:
-            a, b = ev["metrics"]["paper"][m], ev["metrics"]["tuned"][m]
-            cells.append(f"{a['mean']:.3g} [{a['ci95'][0]:.3g}, {a['ci95'][1]:.3g}] → "
-                         f"{b['mean']:.3g} [{b['ci95'][0]:.3g}, {b['ci95'][1]:.3g}]")
-        n = ev["metrics"]["tuned"][metrics[0]]["n"]
+        where = f"--tuned-run {label}={d}"
+        path = pathlib.Path(d) / "evaluation.json"
+        if not path.is_file():
+            raise SweepError(f"{where}: no evaluation.json there; expected a `vacjax tune` "
+                             f"output directory")
+        try:
+            ev = json.loads(path.read_text())
+            gains = "; ".join(f"{k.split('.')[-1]} = " + ", ".join(f"{x:.3g}" for x in
+                                                                  np.atleast_1d(v))
+                              for k, v in ev["gains"]["tuned"].items())
+            cells = []
+            for m in list(metrics) + ["diverged"]:
+                a, b = ev["metrics"]["paper"][m], ev["metrics"]["tuned"][m]
+                cells.append(f"{a['mean']:.3g} [{a['ci95'][0]:.3g}, {a['ci95'][1]:.3g}] → "
+                             f"{b['mean']:.3g} [{b['ci95'][0]:.3g}, {b['ci95'][1]:.3g}]")
+            n = ev["metrics"]["tuned"][metrics[0]]["n"]
+        except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
+            raise SweepError(f"{where}: {str(path)!r} is not a tuning evaluation with the "
+                             f"gains and the metrics {list(metrics)} ({type(e).__name__}: "
+                             f"{e}); expected the evaluation.json `vacjax tune` writes") from None
         lines.append(f"| {label} | {gains} | " + " | ".join(cells) + f" | {n} |")
     return "\n".join(lines)
 
@@ -210,47 +261,56 @@ def register(sub) -> None:
 
 
 def main(args) -> int:
+    """Every input and output is checked before the first law runs (the spec, the metrics,
+    --tuned-run, --chunk, and the paths of the stores, figures and report, which stay inside
+    their directories); the output directory is locked for the run and the report written
+    atomically, so a refused comparison leaves nothing and a finished one no partial file."""
+    from vacjax import outputs
     from vacjax.studies import heatmap
 
-    try:
-        base, specs, cmp = load(args.spec, args.instances, args.set)
-    except SweepError as e:
-        print(f"vacjax compare: {e}", file=sys.stderr)
-        return 2
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    for label, spec in specs.items():
-        print(f"[{label}]", file=sys.stderr)
-        sweep_lib.run_sweep(spec, out / f"{label}.zarr", chunk=args.chunk,
-                            progress=not args.no_progress)
-    metrics = list(cmp.get("metrics", ["vel_rmse", "chatter_tv"]))
+    base, specs, cmp = load(args.spec, args.instances, args.set)
+    if args.chunk is not None and args.chunk < 1:
+        raise SweepError(f"--chunk {args.chunk}: expected a positive number of instances")
+    out = outputs.check_dir(args.out)
+    report_path = outputs.check_file(args.report or out / "REPORT.md", (".md",), "--report")
+    figs = outputs.check_dir(args.figures or out, "--figures")
+    stores = {label: outputs.child(out, label, "compare.law.label", ".zarr") for label in specs}
+    metrics = list(cmp["metrics"])
     first = next(iter(specs.values()))
     names = [a.name for a in first.axes]
-    figs = pathlib.Path(args.figures or out)
-    figs.mkdir(parents=True, exist_ok=True)
-    x, y = names[0], names[1] if len(names) > 1 else names[0]
+    x, y = names[0] if names else None, names[1] if len(names) > 1 else None
     facet = names[2] if len(names) > 2 else None
-    for label in specs if len(names) > 1 else ():  # a 1-D grid has no heatmap; the report has it all
-        for metric in metrics + ["diverged"]:
-            stat = "mean"
-            heatmap.heatmap(str(out / f"{label}.zarr"), x=x, y=y, metric=metric,
-                            out=str(figs / f"{label}_{metric}.png"), stat=stat, facet=facet,
-                            annotate=True, title=f"{label}: {stat} {metric}")
-    runs = dict(r.split("=", 1) for r in args.tuned_run)
-    for label, d in runs.items():
-        if not (pathlib.Path(d) / "evaluation.json").exists():
-            print(f"vacjax compare: --tuned-run {label}={d}: no evaluation.json there",
-                  file=sys.stderr)
-            return 2
+    # a 1-D grid has no heatmap; the report has it all
+    figures = {(label, metric): outputs.child(figs, f"{label}_{metric}", "compare.law.label",
+                                              ".png")
+               for label in (specs if len(names) > 1 else ()) for metric in metrics + ["diverged"]}
+    runs = {}
+    for r in args.tuned_run:
+        label, sep, d = r.partition("=")
+        if not sep or label not in specs:
+            raise SweepError(f"--tuned-run {r!r}: expected LABEL=DIR with LABEL one of "
+                             f"{list(specs)}")
+        runs[label] = d
     tuned = tuned_table(runs) if runs else ""
     import shlex
 
     duration = sweep_lib.cell_configs(first)[0]["sim.duration"]
     run = (f"Run: {first.instances} instances per cell, {duration:g} s horizon, "
            f"`vacjax {' '.join(shlex.quote(a) for a in sys.argv[1:])}`.")
-    text = report(out, base, list(specs), metrics, int(cmp.get("bootstrap", 9999)),
-                  title=first.description or "Law comparison", tuned=tuned, run=run)
-    path = pathlib.Path(args.report or out / "REPORT.md")
-    path.write_text(text)
-    print(f"wrote {path}", file=sys.stderr)
+    with outputs.exclusive(out, "comparison output"):
+        out.mkdir(parents=True, exist_ok=True)
+        for label, spec in specs.items():
+            print(f"[{label}]", file=sys.stderr)
+            sweep_lib.run_sweep(spec, stores[label], chunk=args.chunk,
+                                progress=not args.no_progress)
+        for (label, metric), fig in figures.items():
+            stat = "mean"
+            heatmap.heatmap(str(stores[label]), x=x, y=y, metric=metric, out=str(fig),
+                            stat=stat, facet=facet, annotate=True,
+                            title=f"{label}: {stat} {metric}")
+        text = report(out, base, list(specs), metrics, int(cmp["bootstrap"]),
+                      title=first.description or "Law comparison", tuned=tuned, run=run)
+        report_path.parent.mkdir(parents=True, exist_ok=True)
+        outputs.atomic_write_bytes(report_path, text.encode())
+    print(f"wrote {report_path}", file=sys.stderr)
     return 0

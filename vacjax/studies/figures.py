@@ -141,19 +141,29 @@ def output_path(path: str | pathlib.Path, fmt: str | None) -> pathlib.Path:
 def save(fig, path: str | pathlib.Path, fmt: str | None = None, dpi: int = DPI) -> pathlib.Path:
     """Write ``fig`` (PNG at ``dpi``, 300 by default, or vector PDF/SVG) and close it; returns
     the path."""
+    from vacjax import outputs
+
     plt = pyplot()
     path = output_path(path, fmt)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".png":
-        _save_png(fig, path, dpi)
-    else:  # no creation date and fixed SVG ids: the same figure gives the same bytes
-        import matplotlib
+    # drawn under a temporary name and renamed: a kill never leaves a truncated figure
+    tmp = outputs.tmp_file(path)
+    try:
+        if path.suffix == ".png":
+            _save_png(fig, tmp, dpi)
+        else:  # no creation date and fixed SVG ids: the same figure gives the same bytes
+            import matplotlib
 
-        kind = path.suffix[1:]
-        with matplotlib.rc_context({"svg.hashsalt": "vacjax"}):
-            fig.savefig(path, format=kind, metadata={"svg": {"Date": None},
-                                                     "pdf": {"CreationDate": None}}[kind])
-    plt.close(fig)
+            kind = path.suffix[1:]
+            with matplotlib.rc_context({"svg.hashsalt": "vacjax"}):
+                fig.savefig(tmp, format=kind, metadata={"svg": {"Date": None},
+                                                        "pdf": {"CreationDate": None}}[kind])
+        outputs.replace_file(tmp, path, fsync=False)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    finally:
+        plt.close(fig)
     return path
 
 

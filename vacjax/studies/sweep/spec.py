@@ -9,7 +9,6 @@ import hashlib
 import json
 import os
 import pathlib
-import tomllib
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -304,13 +303,12 @@ def load_spec(path: str | os.PathLike, overrides: Sequence[str] = (),
     """Read and validate a sweep spec. ``config_files`` (e.g. a tuned ``gains.toml``) are layered
     over the spec's ``[config]`` — and become part of the spec (its text and hash)."""
     path = pathlib.Path(path)
-    if not path.exists():
-        raise SweepError(f"sweep spec {str(path)!r}: file not found")
-    text = path.read_text()
     try:
-        tree = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise SweepError(f"sweep spec {str(path)!r}: not valid TOML ({e})") from None
+        text, tree = schema.read_toml(path, "sweep spec")
+    except SweepError:
+        raise
+    except ConfigError as e:
+        raise SweepError(str(e)) from None
     for f in config_files:
         layer = config_lib.load_toml(f)  # flat section.key mapping; raises ConfigError
         tree["config"] = {**config_lib.flatten(dict(tree.get("config", {}))), **layer}
