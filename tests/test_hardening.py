@@ -160,3 +160,161 @@ def test_spec_that_is_not_toml_text(tmp_path, capsys, what):
     refused(["sweep", str(bad), "--out", str(out)], tmp_path, capsys, "sweep spec", *words)
     refused(["simulate", "--config", str(bad), "--out", str(out)], tmp_path, capsys,
             "--config", *words)
+
+
+# --- simulate, sweep, bench, export-ros2, tune: flags and keys ----------------------------------
+
+
+def _csv(tmp_path, text, name="f.csv"):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+SIM = ["simulate"]
+
+
+@pytest.mark.parametrize("sets, words", [
+    (["sim.dt=1e-12"], ("sim.duration = 8.0", "steps of sim.dt = 1e-12", "expected at most")),
+    (["sim.duration=1e9"], ("sim.duration = 1000000000.0", "expected at most 1e+08 steps")),
+    (["sim.duration=100000"], ("sim.duration = 100000", "MB", "--record-every")),
+    (["metrics.hf_cutoff=600"], ("metrics.hf_cutoff = 600", "Nyquist", "500 Hz")),
+    (["controller.filter_fc=900"], ("controller.filter_fc = 900", "Nyquist")),
+    (["sim.dt=0.01", "metrics.hf_cutoff=51"], ("metrics.hf_cutoff = 51", "50 Hz")),
+    (["actuator.bandwidth_hz=501"], ("actuator.bandwidth_hz = 501", "Nyquist")),
+    (["sim.record_every=100000"], ("sim.record_every = 100000", "longer than the run")),
+])
+def test_simulate_keys_out_of_range(tmp_path, capsys, sets, words):
+    argv = SIM + [a for s in sets for a in ("--set", s)] + ["--out", str(tmp_path / "out")]
+    refused(argv, tmp_path, capsys, *words)
+
+
+def test_simulate_record_every_longer_than_the_run(tmp_path, capsys):
+    refused(SIM + ["--record-every", "9000", "--out", str(tmp_path / "out")], tmp_path, capsys,
+            "--record-every 9000", "longer than the run (8000 steps")
+
+
+@pytest.mark.parametrize("content, sets, words", [
+    ("t, fx, fx\n0, 1, 1\n0.1, 2, 2\n", ["force.profile=file"], ("column 'fx' appears twice",)),
+    ("t, fx\n0, 1\n9.5, 2\n", ["force.profile=file"], ("outside the run", "sim.duration = 8.0")),
+    ("t, fx\n0, 1\n0.1, 2\n", [], ("force.file =", "force.profile = 'paper-push'",
+                                   "expected force.profile = 'file'")),
+    ("t, fx\n0, 1\n0.1, 2\n", ["force.profile=file", "force.topic=/wrench"],
+     ("force.topic = '/wrench'", "a CSV has no topics")),
+])
+def test_force_file_cross_checks(tmp_path, capsys, content, sets, words):
+    f = _csv(tmp_path, content)
+    argv = SIM + ["--set", f"force.file={f}"] + [a for s in sets for a in ("--set", s)]
+    refused(argv + ["--out", str(tmp_path / "out")], tmp_path, capsys, *words)
+
+
+def test_force_file_with_too_many_rows(tmp_path, capsys):
+    from vacjax.setup import profiles
+
+    n = profiles.FILE_MAX_ROWS + 1
+    f = _csv(tmp_path, "t, fx\n" + "".join(f"{i * 1e-5:.5f}, 0\n" for i in range(n)))
+    refused(SIM + ["--set", "force.profile=file", "--set", f"force.file={f}", "--out",
+                   str(tmp_path / "out")], tmp_path, capsys, f"{n} samples; expected at most")
+
+
+def test_output_paths_of_simulate_and_the_cache(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    refused(SIM + ["--out", str(tmp_path / ("y" * 250))], tmp_path, capsys, "--out",
+            "bytes long")
+    refused(["--cache-dir", str(afile), *SIM, "--out", str(tmp_path / "o")], tmp_path, capsys,
+            "--cache-dir", "exists and is a file")
+
+
+@pytest.mark.parametrize("flags, words", [
+    (["--num-processes", "0"], ("--num-processes 0", "expected an integer >= 1")),
+    (["--num-processes", "2", "--process-id", "2"], ("--process-id 2", "[0, --num-processes = 2)")),
+    (["--process-id", "0"], ("--process-id 0", "--num-processes with it")),
+    (["--batch", "0"], ("--batch 0",)),
+    (["--memory-budget", "-1"], ("--memory-budget -1.0",)),
+    (["--cells", "99"], ("--cells '99'", "[0, 2)")),
+])
+def test_sweep_flags(tmp_path, capsys, flags, words):
+    spec = _compare_spec(tmp_path, body=COMPARE.split("[compare]")[0])
+    refused(["sweep", str(spec), "--out", str(tmp_path / "s.zarr"), *flags], tmp_path, capsys,
+            *words)
+
+
+@pytest.mark.parametrize("flags, words", [
+    (["--repeat", "0"], ("--repeat 0", "expected an integer >= 1")),
+    (["--json", "{tmp}"], ("--json", "is a directory")),
+    (["--json", "{tmp}/b.txt"], ("--json", "ending in .json")),
+])
+def test_bench_flags(tmp_path, capsys, flags, words):
+    flags = [f.replace("{tmp}", str(tmp_path)) for f in flags]
+    refused(["bench", "--steps", "10", "--batch", "1", *flags], tmp_path, capsys, *words)
+
+
+@pytest.mark.parametrize("out, words", [
+    ("{tmp}", ("is a directory",)),
+    ("{tmp}/x.png", ("ending in .yaml | .yml",)),
+    ("{tmp}/afile/x.yaml", ("is a file, not a directory",)),
+])
+def test_export_ros2_out(tmp_path, capsys, out, words):
+    (tmp_path / "afile").write_text("x")
+    refused(["export-ros2", "--out", out.replace("{tmp}", str(tmp_path))], tmp_path, capsys,
+            "--out", *words)
+
+
+def test_export_ros2_creates_a_missing_parent(tmp_path, capsys):
+    out = tmp_path / "new" / "dir" / "a.yaml"
+    assert cli.main(["--no-cache", "export-ros2", "--out", str(out)]) == 0
+    assert out.read_text().startswith(("admittance_controller", "#"))
+    assert sorted(p.name for p in out.parent.iterdir()) == ["a.yaml"]  # no temporary left
+
+
+TUNE = ROOT / "sweeps" / "tune_tiny.toml"
+
+
+@pytest.mark.parametrize("edit, words", [
+    (("checkpoint_every = 2", "checkpoint_every = 0"), ("train.checkpoint_every = 0",)),
+    (("[train]", "[train]\nend_lr_frac = 1.5"), ("train.end_lr_frac = 1.5", "at most 1")),
+    (("warmup = 1", "warmup = 6"), ("train.warmup = 6", "than train.steps = 6")),
+    (("vel_mse = 1.0\nchatter_tv = 0.5\noverspeed = 1.0\ntorque = 1.0",
+      "vel_mse = 0.0\nchatter_tv = 0\noverspeed = 0\ntorque = 0\ndiverged = 0"),
+     ("every weight is 0",)),
+])
+def test_tune_spec_values_that_train_nothing(tmp_path, capsys, edit, words):
+    text = TUNE.read_text()
+    assert edit[0] in text
+    spec = tmp_path / "t.toml"
+    spec.write_text(text.replace(edit[0], edit[1], 1))
+    refused(["tune", str(spec), "--out", str(tmp_path / "out")], tmp_path, capsys, *words)
+
+
+# --- the lock -----------------------------------------------------------------------------------
+
+
+def test_a_planted_lock_link_is_refused_and_its_target_untouched(tmp_path, capsys):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    spec = _compare_spec(tmp_path, body=COMPARE.split("[compare]")[0])
+    (tmp_path / ".s.zarr.lock").symlink_to(victim)
+    refused(["sweep", str(spec), "--out", str(tmp_path / "s.zarr")], tmp_path, capsys,
+            "lock file", "symbolic link", "refusing to write through it")
+    assert victim.read_text() == "precious"
+    with pytest.raises(outputs.OutputError, match="symbolic link"):
+        with outputs.exclusive(tmp_path / "s.zarr"):
+            pass
+    assert victim.read_text() == "precious"
+
+
+def test_a_store_and_a_link_to_it_are_one_writer(tmp_path):
+    real = tmp_path / "real.zarr"
+    real.mkdir()
+    link = tmp_path / "link.zarr"
+    link.symlink_to(real)
+    with outputs.exclusive(real):
+        with pytest.raises(outputs.LockError, match="in use by PID"):
+            with outputs.exclusive(link):
+                pass
+    with outputs.exclusive(link):  # and the other way round
+        with pytest.raises(outputs.LockError, match=f"in use by PID {os.getpid()}"):
+            with outputs.exclusive(real):
+                pass
+    assert not outputs.lock_path(real).exists()

@@ -76,6 +76,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.cpu_devices != 1:
         xla_flags.apply_cpu_devices(args.cpu_devices or None)
+    if args.cache_dir is not None:  # a path that cannot be a cache is refused even unused
+        from vacjax import outputs
+
+        try:
+            outputs.check_dir(args.cache_dir, "--cache-dir")
+        except ConfigError as e:
+            print(f"vacjax: configuration error: {e}", file=sys.stderr)
+            return 2
     if not args.no_cache:
         provenance.enable_compilation_cache(args.cache_dir)
     compile_progress.collect_less()

@@ -114,11 +114,15 @@ def register(sub) -> None:
 
 
 def main(args) -> int:
+    from vacjax import outputs
+
+    if args.out != "-":  # a YAML file, checked before the config is read
+        outputs.check_file(args.out, (".yaml", ".yml"), "--out")
     cfg = config_lib.load(args.scenario, tuple(args.config), tuple(args.set))
     text = dumps(cfg, args.controller)
     if args.out == "-":
         sys.stdout.write(text)
     else:
-        pathlib.Path(args.out).write_text(text)
+        outputs.atomic_write_bytes(pathlib.Path(args.out), text.encode())
         print(f"vacjax export-ros2: wrote {args.out}", file=sys.stderr)
     return 0

@@ -175,6 +175,18 @@ def lock_path(path: pathlib.Path) -> pathlib.Path:
     return path.parent / f".{path.name}.lock"
 
 
+def check_lock_file(path: str | os.PathLike) -> None:
+    """Refuse an output whose lock file is a symbolic link or not a plain file. It is never
+    opened: opening a planted link (to truncate it, as lock files are) would overwrite whatever
+    it points at."""
+    shown = pathlib.Path(path).absolute()
+    lp = lock_path(shown)
+    if lp.is_symlink() or (lp.exists() and not lp.is_file()):
+        raise OutputError(f"--out {_short(shown)}: the lock file {_short(lp)} is a symbolic "
+                          f"link or not a plain file; refusing to write through it (remove it "
+                          f"if no vacjax process is running there)")
+
+
 @contextlib.contextmanager
 def exclusive(path: str | os.PathLike, what: str = "output", log=None) -> Iterator[None]:
     """Hold the exclusive writer's lock of ``path`` (a store or an output directory) for the
@@ -191,12 +203,7 @@ def exclusive(path: str | os.PathLike, what: str = "output", log=None) -> Iterat
     except OSError as e:
         raise OutputError(f"--out {_short(shown)}: cannot create {_short(lp.parent)} "
                           f"({e.strerror}); expected a writable location") from None
-    if lp.is_symlink() or (lp.exists() and not lp.is_file()):
-        # never opened: opening a planted link (to truncate it, as lock files are) would
-        # overwrite whatever it points at
-        raise OutputError(f"--out {_short(shown)}: the lock file {_short(lp)} is a symbolic "
-                          f"link or not a plain file; refusing to write through it (remove it "
-                          f"if no vacjax process is running there)")
+    check_lock_file(shown)
     stale = _read_holder(lp)
     lock = filelock.FileLock(str(lp), timeout=0)
     try:
@@ -313,6 +320,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, fsync: bool = True)
     see the old bytes or the new ones. ``fsync=False`` skips flushing to the disk (for files
     whose loss a later check detects anyway, such as checksummed completion markers)."""
     path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_file(path)
     # O_NOFOLLOW: a link planted at the temporary name is not written through
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_NOFOLLOW", 0), 0o666)

@@ -256,6 +256,36 @@ def plot_interaction(cfg: config_lib.Config, traj: dict[str, np.ndarray],
 OUTPUT_FILES = ("summary.json", "trajectory.nc", "figure.png", "figure.pdf", "figure.svg")
 
 
+# float32 numbers of one recorded sample per model dimension (a generous count of the
+# trajectory's (time, axis) and (time, joint) variables), and the copies a run holds of it
+# (device result, host array, the NetCDF writer's buffer).
+TRAJECTORY_COPIES = 3
+
+
+def trajectory_bytes(cfg, record_every: int | None = None) -> int:
+    """Upper estimate of the memory the recorded trajectory of one run takes."""
+    rec = max(cfg["sim.record_every"] if record_every is None else record_every, 1)
+    samples = cfg.n_steps // rec + 1
+    width = max(cfg.spec.n, len(cfg.spec.q0), 1)
+    return TRAJECTORY_COPIES * samples * len(TRAJECTORY_VARS) * width * 4
+
+
+def check_trajectory_memory(cfg, record_every: int | None = None) -> None:
+    """Refuse, before any tracing, a run whose trajectory cannot fit this machine's memory,
+    with the estimate and the decimation that would fit."""
+    from vacjax.studies.sweep.memory import available_memory_mb
+
+    need = trajectory_bytes(cfg, record_every) / 2**20
+    have = available_memory_mb(fraction=0.5, per_device=False)
+    if need > have:
+        rec = max(cfg["sim.record_every"] if record_every is None else record_every, 1)
+        fit = int(rec * need / have) + 1
+        raise config_lib.ConfigError(
+            f"sim.duration = {cfg['sim.duration']!r}: the trajectory of {cfg.n_steps // rec + 1} "
+            f"samples needs ≈ {need:.0f} MB, more than the ≈ {have:.0f} MB available; expected "
+            f"a shorter run or --record-every {fit} or more")
+
+
 def check_out(out: str | pathlib.Path) -> pathlib.Path:
     """``--out`` before any work: a writable directory that is absent, empty or holds only a
     previous run's outputs (the whole directory is replaced atomically)."""
@@ -312,6 +342,11 @@ def main(args) -> int:
                                      f"number of steps between recorded samples")
     cfg = config_lib.load(args.scenario, tuple(args.config), tuple(args.set))
     config_lib.check_scored(cfg)
+    if args.record_every is not None and args.record_every > cfg.n_steps:
+        raise config_lib.ConfigError(
+            f"--record-every {args.record_every}: longer than the run ({cfg.n_steps} steps of "
+            f"sim.dt); expected at most {cfg.n_steps}")
+    check_trajectory_memory(cfg, args.record_every)
     out = check_out(args.out)
     print(f"vacjax simulate: scenario {cfg.scenario}, model {cfg['sim.model']}, "
           f"{cfg['sim.duration']} s at dt = {cfg['sim.dt']} s on {provenance.device()}",

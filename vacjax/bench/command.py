@@ -718,6 +718,17 @@ def main(args) -> int:
             print(f"vacjax bench: --json {args.json!r}: directory {str(target.parent)!r} does "
                   "not exist", file=sys.stderr)
             return 2
+        from vacjax import outputs
+
+        outputs.check_file(target, (".json",), "--json")
+    for flag, value, low in (("--repeat", args.repeat, 1), ("--ref-instances", args.ref_instances, 0),
+                             ("--nthread", args.nthread, 0), ("--max-batch", args.max_batch, 1),
+                             ("--scale-steps", args.scale_steps, 2),
+                             ("--scale-batch", args.scale_batch, 1)):
+        if value < low:
+            from vacjax.setup.config import ConfigError
+
+            raise ConfigError(f"{flag} {value}: expected an integer >= {low}")
     skip = set(args.skip)
     notes: list[str] = []
     if not ref.batch_available():
@@ -743,7 +754,9 @@ def main(args) -> int:
 
     def write():
         if args.json:
-            pathlib.Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
+            from vacjax import outputs
+
+            outputs.atomic_write_bytes(args.json, (json.dumps(doc, indent=2) + "\n").encode())
 
     if args.human:
         doc["human"] = []

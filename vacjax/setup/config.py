@@ -549,6 +549,8 @@ def _check_cross(v: dict[str, Any], spec: ModelSpec, facts: "_models.ModelFacts"
         raise ConfigError(
             f"sim.duration = {v['sim.duration']!r}: expected at least two steps of sim.dt"
         )
+    _check_size(v)
+    _check_nyquist(v)
     _check_law(v)
     _check_fidelity(v, spec, len(spec.q0))
     if (v["force.profile"] == "human" or v["env.wall"]) and v["sensor.accel"] == "exact":
@@ -559,6 +561,14 @@ def _check_cross(v: dict[str, Any], spec: ModelSpec, facts: "_models.ModelFacts"
             "(the exact accelerometer solves eq. 52's loop through the arm alone, not through "
             "the coupled hand/contact solve)")
     profile = v["force.profile"]
+    if v["force.file"] and profile != "file":
+        raise ConfigError(
+            f"force.file = {v['force.file']!r} with force.profile = {profile!r}: expected "
+            f"force.profile = 'file' (the file is read only by that profile), or no force.file")
+    if v["force.topic"] and not (profile == "file" and _is_bag(v["force.file"])):
+        raise ConfigError(
+            f"force.topic = {v['force.topic']!r}: expected a ROS 2 bag (.mcap or a bag folder) "
+            f"as force.file with force.profile = 'file'; a CSV has no topics")
     if profile == "file":
         if not v["force.file"]:
             raise ConfigError("force.file = '': force.profile = 'file' needs a file of samples")
@@ -572,6 +582,46 @@ def _check_cross(v: dict[str, Any], spec: ModelSpec, facts: "_models.ModelFacts"
     if profile not in ("random", "file", "human"):  # the profile's own fields: a typo fails
         profiles.check_params(profile, v["force.params"], where="force.params")  # here, not later
     _check_human_env(v, spec)
+
+
+# The most steps one run may take: 10⁸ steps is a day of one instance at ~1 µs per step, and
+# beyond 2³¹ the step counters of the scan would wrap. Longer runs are refused at validation,
+# not in the allocator.
+MAX_STEPS = 10**8
+
+
+def _check_size(v: dict[str, Any]) -> None:
+    steps = v["sim.duration"] / v["sim.dt"]
+    if steps > MAX_STEPS:
+        raise ConfigError(
+            f"sim.duration = {v['sim.duration']!r}: {steps:.3g} steps of sim.dt = "
+            f"{v['sim.dt']!r} s; expected at most {MAX_STEPS:.0e} steps (a shorter run or a "
+            f"larger step)")
+    if v["sim.record_every"] > steps:
+        raise ConfigError(
+            f"sim.record_every = {v['sim.record_every']!r}: longer than the run "
+            f"({int(round(steps))} steps); expected at most {int(round(steps))}")
+
+
+def _check_nyquist(v: dict[str, Any]) -> None:
+    """Every cut-off below the Nyquist frequency 1/(2 sim.dt) of the step it is sampled at: a
+    discrete filter's pole beyond it aliases, and a chatter band above it is empty (chatter_hf
+    would read 0 whatever the controller does)."""
+    nyquist = 0.5 / v["sim.dt"]
+    cutoffs = {"metrics.hf_cutoff": True, "metrics.osc_cutoff": True,
+               "controller.filter_fc": "lowpass" in v["controller.filter"],
+               "sensor.accel_bandwidth_hz": v["sensor.accel_bandwidth_hz"] > 0,
+               "actuator.bandwidth_hz": v["actuator.bandwidth_hz"] > 0}
+    for key, used in cutoffs.items():
+        if used and v[key] > nyquist * (1 + 1e-9):
+            raise ConfigError(
+                f"{key} = {v[key]!r}: above the Nyquist frequency 1/(2 sim.dt) = {nyquist:g} Hz "
+                f"of sim.dt = {v['sim.dt']!r} s; expected at most {nyquist:g} Hz")
+
+
+def _is_bag(path: str) -> bool:
+    p = pathlib.Path(path)
+    return p.suffix.lower() == ".mcap" or p.is_dir()
 
 
 def check_scored(cfg: "Config") -> None:

@@ -517,9 +517,19 @@ def _file_error(path, problem):
     return ConfigError(f"force.file = {str(path)!r}: {problem}")
 
 
+# A recorded force longer than this is not read (a 1 kHz recording of ~8 minutes; the table it
+# is resampled into holds one row per step anyway).
+FILE_MAX_ROWS = 500_000
+FILE_MAX_BYTES = 64 * 2**20
+
+
 @functools.lru_cache(maxsize=16)
 def _read_csv(path: str, mtime_ns: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     del mtime_ns  # part of the cache key only: an edited file is read again
+    size = pathlib.Path(path).stat().st_size
+    if size > FILE_MAX_BYTES:
+        raise _file_error(path, f"{size / 2**20:.3g} MB; expected a CSV of at most "
+                                f"{FILE_MAX_BYTES // 2**20} MB ({FILE_MAX_ROWS} samples)")
     try:
         with open(path, newline="") as f:
             rows = list(csv.reader(f))
@@ -528,7 +538,13 @@ def _read_csv(path: str, mtime_ns: int) -> tuple[np.ndarray, dict[str, np.ndarra
     rows = [r for r in rows if r and not r[0].lstrip().startswith("#")]
     if len(rows) < 3:
         raise _file_error(path, "expected a header row and at least two samples")
+    if len(rows) - 1 > FILE_MAX_ROWS:
+        raise _file_error(path, f"{len(rows) - 1} samples; expected at most {FILE_MAX_ROWS}")
     header = [h.strip().lower() for h in rows[0]]
+    twice = sorted({h for h in header if header.count(h) > 1})
+    if twice:
+        raise _file_error(path, f"header {rows[0]!r}: column {twice[0]!r} appears twice; "
+                                f"expected each column once")
     unknown = [h for h in header if h != "t" and h not in FILE_COLUMNS]
     if "t" not in header or unknown:
         raise _file_error(
@@ -635,6 +651,11 @@ def file_profile(path: str, axes: Sequence[str], dt: float, duration: float,
         raise _file_error(
             path, f"no column for the model's task axes {list(axes)} (columns {list(cols)})"
         )
+    if t[-1] > duration + 0.5 * dt or t[0] < -0.5 * dt:
+        raise _file_error(
+            path, f"samples from t = {t[0]!r} to {t[-1]!r} s, outside the run [0, sim.duration "
+                  f"= {duration!r}] s; expected a recording within the run (trim it, or set "
+                  f"sim.duration)")
     n_rows = int(round(duration / dt)) + 1
     ts = dt * np.arange(n_rows)
     table = np.zeros((n_rows, len(axes)))

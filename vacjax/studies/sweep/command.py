@@ -27,6 +27,10 @@ def _select_cells(spec: Spec, cells: str | None, where: Sequence[str]) -> list[i
             out = [int(c) for c in cells.split(",") if c.strip()]
         except ValueError:
             raise SweepError(f"--cells {cells!r}: expected comma-separated cell indices") from None
+        wrong = [c for c in out if not 0 <= c < spec.n_cells]
+        if wrong or not out:
+            raise SweepError(f"--cells {cells!r}: expected cell indices in [0, {spec.n_cells})"
+                             + (f" ({wrong[0]} is not one)" if wrong else ""))
     if where:
         conds = []
         for w in where:
@@ -151,7 +155,25 @@ def main_verify(args) -> int:
     return 0
 
 
+def check_flags(args) -> None:
+    """The numeric flags of ``vacjax sweep``, before the spec is read."""
+    for flag, value, low in (("--num-processes", args.num_processes, 1),
+                             ("--batch", args.batch, 1), ("--instances", args.instances, 1)):
+        if value is not None and value < low:
+            raise SweepError(f"{flag} {value}: expected an integer >= {low}")
+    if args.memory_budget is not None and not args.memory_budget > 0:
+        raise SweepError(f"--memory-budget {args.memory_budget}: expected a positive number of "
+                         f"MB")
+    if args.process_id is not None:
+        if args.num_processes is None:
+            raise SweepError(f"--process-id {args.process_id}: expected --num-processes with it")
+        if not 0 <= args.process_id < args.num_processes:
+            raise SweepError(f"--process-id {args.process_id}: expected an index in [0, "
+                             f"--num-processes = {args.num_processes})")
+
+
 def main(args) -> int:
+    check_flags(args)
     spec = load_spec(args.spec, overrides=args.set, instances=args.instances,
                      config_files=args.config)
     cells = _select_cells(spec, args.cells, args.where)
@@ -166,6 +188,7 @@ def main(args) -> int:
     from vacjax import outputs
 
     store = outputs.check_dir(args.out)
+    outputs.check_lock_file(store)
     if args.chunk is not None and args.chunk < 0:
         raise SweepError(f"--chunk {args.chunk}: expected a positive number of instances per "
                          f"chunk (0 or omitted: sized from the memory budget)")

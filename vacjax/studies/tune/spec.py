@@ -85,6 +85,24 @@ class TuneSpec:
         return hashlib.sha256(self.text.encode()).hexdigest()[:16]
 
 
+def _check_schedule(train: Mapping[str, Any], objective: Mapping[str, Any]) -> None:
+    """Values each key accepts alone but that leave nothing to train or nothing saved."""
+    if train["checkpoint_every"] < 1:
+        raise ConfigError(f"train.checkpoint_every = {train['checkpoint_every']!r}: expected at "
+                          f"least 1 optimiser step between checkpoints")
+    if train["end_lr_frac"] > 1:
+        raise ConfigError(f"train.end_lr_frac = {train['end_lr_frac']!r}: expected at most 1 "
+                          f"(the schedule decays from lr to end_lr_frac·lr)")
+    if train["schedule"] == "cosine" and train["warmup"] >= train["steps"]:
+        raise ConfigError(f"train.warmup = {train['warmup']!r}: expected fewer warm-up steps "
+                          f"than train.steps = {train['steps']!r}")
+    weights = {k: objective[k] for k, f in OBJECTIVE_FIELDS.items()
+               if f.doc.startswith("weight") and k in objective}
+    if weights and not any(v > 0 for v in weights.values()):
+        raise ConfigError(f"objective = {weights!r}: every weight is 0; expected at least one "
+                          f"positive weight (nothing to minimise)")
+
+
 def load_spec(source: str | os.PathLike | Mapping[str, Any],
               overrides: tuple[str, ...] = ()) -> TuneSpec:
     """Read and validate a tuning spec (a TOML path or an already-parsed mapping). Every error
@@ -132,6 +150,7 @@ def load_spec(source: str | os.PathLike | Mapping[str, Any],
     if heldout["seed"] == train["seed"]:
         raise ConfigError(f"heldout.seed = {heldout['seed']!r}: expected a seed different from "
                           f"train.seed (the held-out batch must not be the training batch)")
+    _check_schedule(train, objective)
     scenario = raw.get("scenario")
     if scenario is not None and not isinstance(scenario, str):
         raise ConfigError(f"scenario = {scenario!r}: expected a scenario name")
