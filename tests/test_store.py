@@ -79,6 +79,103 @@ DAMAGE = {"truncate": _truncate, "truncate_to_zero": _truncate_to_zero, "flip_by
           "delete_markers": _delete_markers, "delete_zattrs": _delete_zattrs}
 
 
+def _edit_json(store, rel, edit):
+    p = store / rel
+    d = json.loads(p.read_text())
+    edit(d)
+    p.write_text(json.dumps(d, indent=4))
+
+
+def _rewrite_coordinate(store):
+    """plant.mass_error_scale's first value → 7.0: a heatmap would label its cells 7.0."""
+    import zarr
+
+    g = zarr.open_group(str(store), mode="r+", zarr_format=2)
+    axis = json.loads(sweep._open_attrs(store)["axes"])[0]
+    v = np.asarray(g[axis][...])
+    v[0] = 7.0
+    g[axis][...] = v
+
+
+def _set_attr(key, value):
+    def damage(store):
+        _edit_json(store, ".zattrs", lambda d: d.update({key: value}))
+        _edit_json(store, ".zmetadata", lambda d: d["metadata"][".zattrs"].update({key: value}))
+    return damage
+
+
+def _stray_marker(store):
+    """A marker for a chunk never computed: its data erased back to the fill and a marker
+    whose checksums match that fill written in its place."""
+    import zarr
+
+    from vacjax.studies.sweep.markers import _write_marker, chunk_digest
+
+    g = zarr.open_group(str(store), mode="r+", zarr_format=2)
+    metrics = json.loads(sweep._open_attrs(store)["spec_json"])["metrics"]
+    for m in metrics:
+        (store / m / "1.1.1").unlink(missing_ok=True)  # cell 3, chunk 1: back to the fill
+    digests = {m: chunk_digest(np.asarray(g[m][1, 1, 16:32])) for m in metrics}
+    _write_marker(store, 3, 1, digests, 0, "x")
+    (store / sweep.DONE_DIR / "000099-00000").write_text("{}")  # and one beyond the grid
+
+
+def _delete_zarray_and_zmetadata(store):
+    (store / "vel_rmse" / ".zarray").unlink()
+    (store / ".zmetadata").unlink()
+
+
+def _byte_order(store):
+    _edit_json(store, "vel_rmse/.zarray", lambda d: d.update(dtype=">f4"))
+
+
+# damage the markers' checksums alone do not see: the manifest does
+METADATA_DAMAGE = {
+    "rewritten_coordinate": _rewrite_coordinate,
+    "deleted_instance_coordinate": lambda s: shutil.rmtree(s / "instance"),
+    "changed_seed": _set_attr("seed", 1234),
+    "changed_spec_hash": _set_attr("spec_hash", "0" * 16),
+    "changed_spec_json": _set_attr("spec_json", "{not json"),
+    "changed_fill_value": lambda s: _edit_json(s, "chatter_tv/.zarray",
+                                               lambda d: d.update(fill_value=0.0)),
+    "stray_marker": _stray_marker,
+    "deleted_zarray_and_zmetadata": _delete_zarray_and_zmetadata,
+    "changed_chunk_attribute": _set_attr("chunk", 8),
+    "byte_order": _byte_order,
+}
+
+
+def _all_bytes(store) -> dict[str, bytes]:
+    return {p.relative_to(store).as_posix(): p.read_bytes() for p in sorted(store.rglob("*"))
+            if p.is_file() and sweep.DONE_DIR not in p.parts}
+
+
+@pytest.mark.parametrize("damage", sorted(METADATA_DAMAGE))
+def test_metadata_damage_is_detected_refused_and_restored(damage, small_store, tmp_path,
+                                                         capsys):
+    from vacjax import cli
+    from vacjax.studies import heatmap as hm
+
+    store = tmp_path / "damaged.zarr"
+    shutil.copytree(small_store, store)
+    METADATA_DAMAGE[damage](store)
+    ver = sweep.verify_store(store)
+    assert not ver.ok, f"{damage} not detected"
+    assert cli.main(["verify", str(store)]) == 1
+    with pytest.raises(hm.HeatmapError, match="fails verification"):
+        hm.report(str(store), file=open(os.devnull, "w"))
+    axes = json.loads(sweep._open_attrs(small_store)["axes"])
+    with pytest.raises(hm.HeatmapError, match="fails verification"):
+        hm.heatmap(str(store), x=axes[0], y=axes[1], metric="vel_rmse",
+                   out=str(tmp_path / "h.png"), pool=True)
+    capsys.readouterr()
+    assert cli.main(["verify", str(store), "--repair", "--no-progress"]) == 0, \
+        capsys.readouterr()
+    assert sweep.verify_store(store).ok
+    # every byte back: metadata and coordinates from the manifest, data recomputed
+    assert _all_bytes(store) == _all_bytes(small_store)
+
+
 def test_undamaged_store_verifies(small_store):
     ver = sweep.verify_store(small_store)
     assert ver.ok and not ver.missing and len(ver.good) == 8

@@ -53,10 +53,8 @@ def _open(store: str, verify: bool = True):
     why = sweep.describe_husk(path)
     if why is not None:
         raise HeatmapError(f"STORE {store!r}: {why}")
-    attrs = sweep._open_attrs(path)
-    layout = sweep.Layout.from_attrs(attrs)
     if verify:
-        ver = sweep.verify_store(path, layout)
+        ver = sweep.verify_store(path)
         if not ver.ok:
             raise HeatmapError(
                 f"STORE {store!r} fails verification ({ver.summary()}); recompute with "
@@ -64,6 +62,11 @@ def _open(store: str, verify: bool = True):
         finished = ver.good
     else:
         finished = sweep.done_chunks(path)
+    try:
+        layout = sweep.Layout.from_attrs(sweep._open_attrs(path))
+    except (KeyError, ValueError, TypeError) as e:
+        raise HeatmapError(f"STORE {store!r}: its attributes are damaged ({type(e).__name__}: "
+                           f"{e}); `vacjax verify {store} --repair` restores them") from None
     try:
         ds = xr.open_zarr(str(path))
     except Exception as e:  # noqa: BLE001 — report what zarr said

@@ -143,6 +143,14 @@ def main_verify(args) -> int:
     ver = verify_store(store)
     print(f"{store}: {ver.summary()}")
     if args.repair and (not ver.ok or ver.missing):
+        from . import manifest
+        from .layout import Layout
+
+        rec = manifest.recorded_attrs(store)
+        grid = Layout.from_attrs(rec) if rec else None
+        # metadata and coordinates first, from the manifest: the spec is read from them
+        for fix in manifest.restore(store, grid and (grid.n_cells, grid.chunks_per_cell)):
+            print(f"{store}: {fix}")
         spec = spec_of_store(store)
         info = run_sweep(spec, store, progress=not args.no_progress,
                          force_resume=args.force_resume)

@@ -117,6 +117,11 @@ def _run_locked(spec, store, chunk, memory_mb, cells, fail_after_chunks, progres
     fid = fingerprint_id(fp)
     t_verify = 0.0
     if process_index == 0:
+        if store.is_dir():  # metadata as created, before it is compared with this spec
+            from . import manifest
+
+            for fix in manifest.restore(store):
+                print(f"vacjax sweep: repaired {str(store)!r}: {fix}", file=log)
         if not check_store(store, plan, fp, force_resume, log=log):
             create_store(store, plan, fp)
             done = set()

@@ -17,6 +17,7 @@ from vacjax import cf
 from vacjax.setup import config as config_lib
 from vacjax.sim import metrics as met
 
+from . import manifest
 from .fingerprints import FINGERPRINT_KEYS, fingerprint, fingerprint_id
 from .markers import DONE_DIR
 from .metadata import _consolidated, _open_attrs, _open_group, describe_husk
@@ -73,6 +74,7 @@ def _store_attrs(plan: Plan, fp: dict) -> dict:
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "instance_key": "randomize.instance_key(seed, cell, instance): cell is the C-order "
                         "flat index over the axes",
+        "manifest": manifest.MANIFEST,  # checksums and copies of the metadata and coordinates
     }
 
 
@@ -180,6 +182,7 @@ def create_store(store: pathlib.Path, plan: Plan, fp: dict | None = None) -> Non
                                     "units": cf.udunits(met.UNITS[m]), "long_name": m})
             zarr.consolidate_metadata(str(tmp), zarr_format=2)
         (tmp / DONE_DIR).mkdir()
+        manifest.write(tmp, spec.metrics)
         if store.is_dir():
             store.rmdir()  # an empty directory (check_store): replace it
         os.rename(tmp, store)
@@ -197,7 +200,9 @@ def repair_layout(store: pathlib.Path, plan: Plan | None = None) -> list[str]:
     as the spec's. Returns what was repaired (empty: nothing was wrong)."""
     import zarr
 
-    fixes = []
+    # the manifest first: it holds every metadata file and coordinate as created, bit for bit
+    fixes = manifest.restore(store, None if plan is None else
+                             (plan.layout.n_cells, plan.layout.chunks_per_cell))
     meta = _consolidated(store)
     if meta is None:
         if (store / ".zattrs").exists() and (store / ".zgroup").exists():

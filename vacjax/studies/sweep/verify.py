@@ -65,13 +65,25 @@ def verify_store(store: str | os.PathLike, layout: Layout | None = None) -> Veri
     (or unreadable) all count as damaged. Reads each metric once (falling back to one chunk at
     a time where the whole read fails, to name the damaged chunks)."""
 
+    from . import manifest
+
     store = pathlib.Path(store)
     why = describe_husk(store)
     if why is not None:
         raise SweepError(f"STORE {str(store)!r}: {why}")
     attrs = _open_attrs(store)
-    layout = Layout.from_attrs(attrs) if layout is None else layout
+    if layout is None:
+        # the attributes as created where the manifest has them: damaged ones cannot misplace
+        # the chunks they are checked against
+        try:
+            layout = Layout.from_attrs(manifest.recorded_attrs(store) or attrs)
+        except (KeyError, ValueError, TypeError) as e:
+            raise SweepError(f"STORE {str(store)!r}: its attributes are damaged ({type(e).__name__}"
+                             f": {e}) and it has no manifest to restore them from") from None
     problems = _layout_problems(store, layout.metrics)
+    if manifest.expected(store, attrs):
+        problems += manifest.check(store, layout.metrics,
+                                   (layout.n_cells, layout.chunks_per_cell))
     marked = {j for j in done_chunks(store) if j[0] < layout.n_cells
               and j[1] < layout.chunks_per_cell}
     allj = {(c, b) for c in range(layout.n_cells) for b in range(layout.chunks_per_cell)}
@@ -109,5 +121,8 @@ def verify_store(store: str | os.PathLike, layout: Layout | None = None) -> Veri
                 continue
             if digest.get(m) != chunk_digest(v):
                 damaged[j] = f"{m} checksum mismatch"
+            elif m == "diverged" and np.any(np.asarray(v) < 0):
+                # the flag's fill (-1): the marker matches a chunk that was never written
+                damaged[j] = "marker of a chunk never computed"
     good = set(markers) - set(damaged)
     return Verification(good, damaged, allj - good - set(damaged), problems)
