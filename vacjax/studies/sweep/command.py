@@ -166,7 +166,7 @@ def main_verify(args) -> int:
 def check_flags(args) -> None:
     """The numeric flags of ``vacjax sweep``, before the spec is read."""
     for flag, value, low in (("--num-processes", args.num_processes, 1),
-                             ("--batch", args.batch, 1), ("--instances", args.instances, 1)):
+                             ("--batch", args.batch, 1)):  # --instances: as sweep.instances
         if value is not None and value < low:
             raise SweepError(f"{flag} {value}: expected an integer >= {low}")
     if args.memory_budget is not None and not args.memory_budget > 0:

@@ -167,7 +167,7 @@ STORE_NAMES = frozenset({"instance", "row", "_done", "_finished"})
 def check_axis_name(name: str) -> None:
     """Refuse an axis name the store cannot hold as a dimension of its own: a metric or store
     variable, a hidden or internal name (``.zattrs``, ``_done``), a path (``a/b``, ``..``)."""
-    where = f"axes.{name}"
+    where = f"axes.{name}" if name.isprintable() else f"axes.{name!r}"
     reserved = STORE_NAMES | set(met.METRIC_NAMES) | set(met.ROW_METRIC_NAMES)
     if name in reserved:
         raise SweepError(f"{where}: {name!r} is a name the store uses for its own data "
