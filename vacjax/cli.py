@@ -12,6 +12,7 @@ COMMAND_MODULES = (
     "vacjax.studies.sweep",
     "vacjax.studies.heatmap",
     "vacjax.studies.paper",
+    "vacjax.studies.sensitivity",
     "vacjax.studies.tune",
     "vacjax.bench",
     "vacjax.docs",
