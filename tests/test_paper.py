@@ -64,6 +64,98 @@ def test_verdict_logic():
     assert paper.Claim("C", "t", "f", [fails]).verdict()[0] == "does not hold"
 
 
+def test_an_effect_within_its_equivalence_margin_is_no_measurable_difference():
+    rng = np.random.default_rng(3)
+    tiny = 0.004 + 0.002 * rng.standard_normal(64)  # C7's size: 0.004 N/s of ≈ 2.5 N/s
+    t = paper.Test("x", "chatter_tv", tiny, "<", margin=0.025).evaluate()
+    assert t["status"] == paper.claims.NO_DIFFERENCE and t["p_equivalence"] < paper.claims.ALPHA
+    big = paper.Test("x", "chatter_tv", -0.5 + 0.01 * rng.standard_normal(64), "<",
+                     margin=0.025).evaluate()
+    assert big["status"] == "holds"
+    # an effect that may be larger than the margin is not declared equivalent
+    wide = paper.Test("x", "chatter_tv", rng.normal(0.0, 0.5, 64), "<", margin=0.025)
+    assert wide.evaluate()["status"] == "inconclusive"
+    holds = paper.Test("a", "m", np.ones(20), ">")
+    same = paper.Test("b", "m", tiny, "<", margin=0.025)
+    assert paper.Claim("C", "t", "f", [holds, same]).verdict()[0] == \
+        paper.claims.NO_DIFFERENCE
+
+
+def _results(**metrics):
+    from vacjax.studies.paper.result import Result
+
+    return {name: Result(None, {k: np.asarray(v, float) for k, v in m.items()}, {}, {})
+            for name, m in metrics.items()}
+
+
+def test_c6_third_test_can_fail():
+    ok = {"vel_rmse": [0.001] * 8, "chatter_tv": [1.0] * 8, "in_layer_frac": [0.9] * 8}
+    thin = {"vel_rmse": [0.001] * 8, "chatter_tv": [3.0] * 8, "in_layer_frac": [1.0] * 8}
+    r = _results(**{"paper-fig7": ok, "paper-fig6": thin})
+    (c6,) = paper.build_claims(r, partial=True)
+    assert c6.id == "C6" and c6.verdict()[0] == "holds"
+    r["paper-fig7"].metrics["in_layer_frac"] = np.zeros(8)  # σ never inside its layer
+    (c6,) = paper.build_claims(r, partial=True)
+    verdict, rows = c6.verdict()
+    assert verdict != "holds" and rows[2]["status"] == "opposite"
+
+
+def test_claim_scenarios_are_read_off_the_claims():
+    from vacjax.studies.paper import claims
+
+    needed = claims.claim_scenarios()
+    assert tuple(needed) == CLAIMS
+    assert sorted(needed["C8"]) == ["paper-fig10", "paper-fig9"]
+    assert "paper-fig8-following-noafc" in needed["C7"]
+    assert all(n in ps.ALL for names in needed.values() for n in names)
+
+
+def test_idealised_ft_noise_has_the_experiment_like_density():
+    from vacjax.studies.paper import readings, run
+
+    exp = config.load("paper-fig12")
+    ideal = readings.idealised_configs({"paper-fig12": exp})["paper-fig12"]
+    a = np.asarray(paper.draw_instances(exp, 4, seed=1).ft_noise_std)[:, 0]
+    b = np.asarray(paper.draw_instances(ideal, 4, seed=1).ft_noise_std)[:, 0]
+    rate_exp, rate_ideal = exp["sensor.ft_rate_hz"], 1.0 / ideal["sim.dt"]
+    # one-sided density σ/√(f_s/2), the same draw in both readings
+    np.testing.assert_allclose(a / np.sqrt(rate_exp / 2), b / np.sqrt(rate_ideal / 2), rtol=1e-6)
+    assert run.ft_noise_density() == pytest.approx(0.1 / np.sqrt(50.0))
+
+
+def test_paper_sources_cover_the_modules_it_imports():
+    import pathlib
+    import sys
+
+    import vacjax
+    from vacjax.studies.paper import command
+    from vacjax.studies.paper import run as _run  # noqa: F401  (the run's own imports)
+
+    root = pathlib.Path(vacjax.__file__).parent
+    covered = {p for pat in command.SOURCES for p in root.glob(pat)}
+    for name, module in list(sys.modules.items()):
+        f = getattr(module, "__file__", None)
+        if name.startswith("vacjax.") and f and not name.startswith(
+                ("vacjax.studies.sensitivity", "vacjax.studies.tune", "vacjax.bench",
+                 "vacjax.experimental", "vacjax.export_ros2", "vacjax.simulate", "vacjax.docs",
+                 "vacjax.studies.compare", "vacjax.cli")):
+            assert pathlib.Path(f) in covered, f"{name} is not in paper.command.SOURCES"
+
+
+def test_committed_paper_report_was_made_by_the_current_sources():
+    import pathlib
+
+    from vacjax.studies.paper import command
+
+    root = pathlib.Path(__file__).resolve().parent.parent
+    meta = json.loads((root / "sweeps/paper/verdicts.json").read_text())["meta"]
+    now = command.sources()["digest"]
+    made = meta.get("sources", {}).get("digest")
+    assert made == now, (
+        f"sweeps/paper was made by other sources (digest {made}, the sources now {now}): "
+        f"regenerate it with `{command.REGENERATE}` and commit the result")
+
+
 def test_draws_are_paired_and_keep_the_believed_model():
     a = config.load("paper-fig11")
     b = config.load("paper-fig12")
@@ -108,7 +200,7 @@ def test_quick_run_writes_gallery_and_all_claims(tmp_path):
         for reading in ("idealised", "experiment-like"):
             v = verdicts[cid][reading]
             assert v["verdict"] in ("holds", "holds only under stated conditions",
-                                    "does not hold")
+                                    "does not hold", "no measurable difference")
             for t in v["tests"]:  # a test whose instances all diverged has no sample (n = 0)
                 assert math.isfinite(t["mean"]) or t["n"] == 0, (cid, reading, t["label"])
     for line in report.splitlines():  # table text escaped: no cell split by a bare |

@@ -148,3 +148,17 @@ def commit() -> str:
         return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         return ""
+
+
+def files_digest(patterns) -> dict[str, object]:
+    """{"digest": SHA-256 (16 hex digits), "files": count} over the package files matching
+    ``patterns`` (globs relative to the package, e.g. ``"sim/*.py"``): each file's relative path
+    and bytes, in sorted order. A result that records it can be checked against the sources
+    that would make it today (a changed file changes the digest; a comment elsewhere does not)."""
+    root = pathlib.Path(__file__).resolve().parent
+    files = sorted({p for pat in patterns for p in root.glob(pat) if p.is_file()})
+    h = hashlib.sha256()
+    for p in files:
+        h.update(str(p.relative_to(root).as_posix()).encode() + b"\0")
+        h.update(p.read_bytes())
+    return {"digest": h.hexdigest()[:16], "files": len(files)}

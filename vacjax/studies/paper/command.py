@@ -23,6 +23,26 @@ from .run import (QUICK_DPI, QUICK_INSTANCES, batch_recordings, check_memory, lo
                   run_all)
 
 
+# The sources whose code makes REPORT.md and verdicts.json: every module the paper run imports
+# (tests/test_paper.py checks the list covers them) and the models it loads. Their digest is
+# recorded with the results, and a test compares a committed report's with today's.
+SOURCES = (
+    "__init__.py", "api.py", "cf.py", "compile_progress.py", "errors.py", "lazy.py",
+    "outputs.py", "provenance.py", "types.py", "xla_flags.py",
+    "control/*.py", "plant/*.py", "plant/**/*.py", "sim/*.py", "setup/*.py",
+    "setup/scenarios/*.py", "studies/__init__.py", "studies/paper/*.py", "studies/stats.py",
+    "studies/figures.py", "studies/heatmap.py", "studies/labels.py", "studies/sharding.py",
+    "studies/sweep/*.py", "data/*.json", "data/models/*.xml",
+)
+REGENERATE = "python -m vacjax paper --out sweeps/paper"
+
+
+def sources() -> dict[str, object]:
+    """The digest of :data:`SOURCES` as the results record it."""
+    return {**provenance.files_digest(SOURCES), "patterns": list(SOURCES),
+            "regenerate": REGENERATE}
+
+
 def register(sub) -> None:
     p = sub.add_parser("paper", help="reproduce the paper: figure gallery + claims C1–C14 over "
                                      "randomised instances (REPORT.md)")
@@ -109,10 +129,12 @@ def _main_locked(args, n: int, n_record: int, out: pathlib.Path) -> int:
                                args.seed, args.quick, log, together=batch_recordings())
     drawing.wait()
     log(f"  ablation and figures {time.perf_counter() - t0:.1f} s")
+    prov = provenance.provenance()
     meta = dict(instances=n, recorded=n if args.quick else n_record, seed=args.seed,
                 format=args.format,
                 quick=args.quick, wall_s=time.perf_counter() - t_start,
-                device=f"{provenance.device()} ({provenance.provenance()['host']})")
+                device=f"{provenance.device()} ({prov['host']})",
+                commit=provenance.commit(), versions=prov["versions"], sources=sources())
     thresholds = ("Thresholds used by absolute tests: \"tracks\" = vel_rmse < "
                   f"{TRACKS} m/s (10 % of ẋ_max); \"overshoots\" = overspeed_max > {OVERSHOOT} "
                   f"m/s; position tracking = RMS < {POS_TRACKS} m.")

@@ -187,6 +187,12 @@ def write_report(out: pathlib.Path, results, claims, ablation, meta, summary_met
         f"instances per scenario{' — QUICK run: short horizons, verdicts not meaningful, figures at 100 dpi' if meta['quick'] else ''}, "
         f"seed {meta['seed']}, {meta['wall_s']:.0f} s on {meta['device']}.",
         "",
+        f"Commit {meta.get('commit') or '?'}; sources digest "
+        f"{meta.get('sources', {}).get('digest', '?')} over "
+        f"{meta.get('sources', {}).get('files', '?')} files "
+        "(`vacjax.studies.paper.command.SOURCES`); "
+        + ", ".join(f"{k} {v}" for k, v in meta.get("versions", {}).items()) + ".",
+        "",
         "Two readings of the experiment-like figures (9–18) and of Fig. 8's acceleration "
         "feedback; Figs. 1–7 have no sensor model and are the same run under both:",
         "",
@@ -200,7 +206,9 @@ def write_report(out: pathlib.Path, results, claims, ablation, meta, summary_met
         "",
         "Randomisation per instance (paired across scenarios): true link masses × U(0.9, 1.1), "
         "force time-warped ≤ 0.1 s and scaled U(0.9, 1.1); Figs. 9–18 also F/T noise U(0.05, "
-        "0.15) N per sample, accelerometer noise U(0.05, 0.2) m/s², and in the experiment-like "
+        "0.15) N per 100-Hz sample (a density of 0.0141 N/√Hz at 0.1 N, which the idealised "
+        "reading's 1-kHz samples keep: ×√10 per sample, the same in-band noise in both "
+        "readings), accelerometer noise U(0.05, 0.2) m/s², and in the experiment-like "
         "reading friction × U(0.5, 1.5). Statistic: mean with a 95 % percentile-bootstrap CI. A test "
         "*holds* when its whole CI is on the claimed side; a claim holds when all its tests do.",
         "",

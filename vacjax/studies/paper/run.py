@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import math
 import sys
 import time
 
@@ -40,13 +41,32 @@ def load_configs(names, quick: bool) -> dict[str, config_lib.Config]:
     return cfgs
 
 
+# The F/T noise of the paper's distribution (ps.FT_NOISE, ps.RANDOM_EXP) is stated per sample at
+# the FT 300-S's 100 Hz: a one-sided density of σ/√(f/2) = 0.0141 N/√Hz at σ = 0.1 N. A reading
+# that samples the F/T sensor at another rate f_s keeps that density, σ·√(f_s/f): the idealised
+# reading (a sample every 1-ms step) gets 0.316 N per sample and the same in-band noise per √Hz as
+# the experiment-like one, instead of a tenth of its noise power.
+FT_NOISE_RATE = 100.0  # Hz
+
+
+def ft_noise_density(std: float = ps.FT_NOISE) -> float:
+    """N/√Hz of a per-sample F/T noise std stated at :data:`FT_NOISE_RATE`."""
+    return std / math.sqrt(FT_NOISE_RATE / 2.0)
+
+
 def draw_instances(cfg: config_lib.Config, n: int, seed: int) -> types.Instance:
     """N randomised instances of a paper scenario (same keys for every scenario, so comparisons
     between scenarios are paired). The controller keeps the configured believed masses while the
-    true masses are jittered: the model is fixed, the world varies."""
+    true masses are jittered: the model is fixed, the world varies. The F/T noise keeps its
+    density at the config's F/T sample rate (:data:`FT_NOISE_RATE`)."""
     inst = randomize.draw_batch(cfg, ps.distribution(cfg.scenario), _keys(n, seed))
     nominal = assemble.instance_from_config(cfg, host=True)
-    return inst.replace(model_scale=jnp.broadcast_to(nominal.model_scale, inst.model_scale.shape))
+    rate = cfg["sensor.ft_rate_hz"] or 1.0 / cfg["sim.dt"]
+    out = inst.replace(model_scale=jnp.broadcast_to(nominal.model_scale, inst.model_scale.shape))
+    if rate != FT_NOISE_RATE:
+        out = out.replace(ft_noise_std=inst.ft_noise_std
+                          * np.float32(math.sqrt(rate / FT_NOISE_RATE)))
+    return out
 
 
 def _keys(n: int, seed: int) -> jax.Array:

@@ -94,13 +94,19 @@ class Evaluator:
             s = dataclasses.replace(s, noisy=True)
         return s
 
+    def _widen_key(self, row: Row, accel: str) -> tuple:
+        # the scenarios with sensor/actuator/friction models widen together (one program for
+        # Figs. 8–18: a stage compiled in with zero numbers leaves a row as it was), the others
+        # each alone; the accelerometer model is a static choice
+        return (row.cfg["sim.model"], "fidelity" if row.name in self.exp else row.name, accel)
+
     def _widen(self, rows: dict[tuple, Row]) -> None:
-        """Each row's Setup with its scenario's sensor/actuator/friction stages widened to cover
-        every row of that scenario seen so far (per accelerometer model: a static choice)."""
+        """Each row's Setup with its sensor/actuator/friction stages widened to cover every row
+        of its widening group (:meth:`_widen_key`) seen so far."""
         setups = {k: self._setup(r) for k, r in rows.items()}
         for k, r in rows.items():
             fid = setups[k].fidelity
-            wk = (r.name, fid.accel)
+            wk = self._widen_key(r, fid.accel)
             w = self._widened.get(wk, fid)
             self._widened[wk] = dataclasses.replace(
                 w, accel_buffer=max(w.accel_buffer, fid.accel_buffer),
@@ -111,7 +117,7 @@ class Evaluator:
                 friction=w.friction or fid.friction)
         for k, r in rows.items():
             r.setup = dataclasses.replace(
-                setups[k], fidelity=self._widened[(r.name, setups[k].fidelity.accel)])
+                setups[k], fidelity=self._widened[self._widen_key(r, setups[k].fidelity.accel)])
 
     def widen_for(self, points) -> None:
         """Size the programs for ``points`` too (call with every design before running any, so
@@ -195,7 +201,8 @@ class Evaluator:
         def task(setup, P_all, I_all, chunk):
             fn = rollout.batched_run(setup, rollout.all_batched(P_all), rollout.all_batched(I_all),
                                      metrics_only=True, metric_names=METRICS)
-            sl = lambda a: a[:chunk]  # noqa: E731
+            rows = jax.tree.leaves(P_all)[0].shape[0]
+            sl = lambda a: a[np.arange(chunk) % rows]  # noqa: E731  (a call's shape)
             return compile_progress.compile_program(
                 fn, jax.tree.map(sl, P_all), jax.tree.map(sl, I_all),
                 key=("sensitivity", setup, chunk, compile_progress.signature(

@@ -105,7 +105,9 @@ def _markdown(out, meta, claims, factors) -> None:
         f"{tp['instance_steps'] / 1e6:.1f} M instance-steps at "
         f"{tp['instance_steps_per_s'] / 1e3:.0f} k/s (compiling {tp['compile_s']:.0f} s). "
         f"Commit {meta['commit'] or '?'}, sources {meta['source_digest']}, spec sha256 "
-        f"{meta['spec_sha256'][:16]}.", "",
+        f"{meta['spec_sha256'][:16]}."
+        + (f" Held as shipped in this quick run (static: a program per level): "
+           f"{', '.join(meta['spec']['held'])}." if meta['spec']['held'] else ""), "",
         "Statistic of a claim: its normalised margin (the test nearest to failing; "
         "`vacjax/studies/sensitivity/analysis.py`). Morris μ* is per unit of a factor's range; "
         "Sobol' indices over the factors listed, the others as shipped. 95 % CIs (SALib's "

@@ -43,7 +43,7 @@ SOBOL_KEYS = {"top", "max_factors", "samples"}
 FACTOR_KEYS = {"key", "range", "levels", "scale", "relative", "source", "paper"}
 MIN_TRAJECTORIES = 2  # Morris: σ of the elementary effects needs two per factor
 MIN_SOBOL = 4  # Saltelli/Sobol' sequence: base samples, a power of 2
-# --quick: a short smoke run of the same factors (ranking only; CIs wide)
+# --quick: a short smoke run of the same factors but the static ones (ranking only; CIs wide)
 QUICK = dict(instances=4, duration=1.0, trajectories=4, samples=8, top=1, max_factors=3)
 
 _INDEXED = re.compile(r"^(?P<key>[a-z_]+\.[A-Za-z_]+)(\[(?P<i>\d+)\])?$")
@@ -118,6 +118,7 @@ class Spec:
     max_factors: int = 5
     samples: int = 64
     quick: bool = False
+    held: tuple[str, ...] = ()  # static factors a --quick run holds as shipped
     path: str = ""
     digest: str = ""  # SHA-256 of the spec file
 
@@ -201,8 +202,16 @@ def from_tree(tree: dict[str, Any], quick: bool = False, path: str = "",
     for k in keys:
         if keys.count(k) > 1:
             _fail("factor.key", k, "each factor once")
+    held: tuple[str, ...] = ()
+    if quick and any(f.base_key in STATIC_KEYS for f in factors):
+        # each level of a static factor compiles programs of its own, which is most of a
+        # short run's time: a quick run holds them as shipped
+        held = tuple(f.key for f in factors if f.base_key in STATIC_KEYS)
+        factors = tuple(f for f in factors if f.base_key not in STATIC_KEYS)
+        if not factors:
+            _fail("[[factor]]", list(held), "a factor that is not static in a --quick run")
     spec = Spec(factors=factors, claims=claims, duration=float(duration), quick=quick,
-                path=path, digest=digest, **sizes)
+                path=path, digest=digest, held=held, **sizes)
     check_against_scenarios(spec)
     return spec
 
@@ -353,15 +362,16 @@ def _snap(key: str, value, dt: float):
 
 def noise_std_scale(cfg: config_lib.Config, point) -> tuple[float, float]:
     """(F/T, accelerometer) factors on the per-instance noise stds the paper's distribution
-    draws, which make their nominal (ps.FT_NOISE, ps.ACC_NOISE) the density of ``point``:
-    σ = ρ·√(f_s/2), f_s the sensor's sample rate (the F/T rate; the accelerometer every step)."""
-    dt = cfg["sim.dt"]
-    ft_rate = cfg["sensor.ft_rate_hz"] or 1.0 / dt
+    draws, which make their nominal the density of ``point``: σ = ρ·√(f_s/2) at sample rate
+    f_s. The F/T draws already keep their density at the config's F/T rate
+    (:func:`vacjax.studies.paper.run.draw_instances`); the accelerometer samples every step."""
+    from vacjax.studies.paper import run as paper_run
+
     values = {f.key: v for f, v in point}
     ft = values.get("sensor.ft_noise_density")
     acc = values.get("sensor.acc_noise_density")
-    return (1.0 if ft is None else ft * math.sqrt(ft_rate / 2.0) / ps.FT_NOISE,
-            1.0 if acc is None else acc * math.sqrt(0.5 / dt) / ps.ACC_NOISE)
+    return (1.0 if ft is None else ft / paper_run.ft_noise_density(),
+            1.0 if acc is None else acc * math.sqrt(0.5 / cfg["sim.dt"]) / ps.ACC_NOISE)
 
 
 def nominal_value(factor: Factor, cfg: config_lib.Config) -> Any:
@@ -369,7 +379,9 @@ def nominal_value(factor: Factor, cfg: config_lib.Config) -> Any:
     if factor.relative:
         return 1.0
     if factor.key == "sensor.ft_noise_density":
-        return ps.FT_NOISE / math.sqrt((cfg["sensor.ft_rate_hz"] or 1.0 / cfg["sim.dt"]) / 2)
+        from vacjax.studies.paper import run as paper_run
+
+        return paper_run.ft_noise_density()
     if factor.key == "sensor.acc_noise_density":
         return ps.ACC_NOISE / math.sqrt(0.5 / cfg["sim.dt"])
     v = cfg[factor.base_key]
