@@ -175,6 +175,16 @@ def test_bad_instances_fail_before_any_work(tmp_path):
     assert not out.exists()
 
 
+def test_a_bad_sensitivity_result_is_refused_before_any_work(tmp_path, capsys):
+    out = tmp_path / "never"
+    bad = tmp_path / "sensitivity.json"
+    bad.write_text("{}")
+    assert cli.main(["--no-cache", "paper", "--out", str(out), "--sensitivity", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "--sensitivity" in err and "sensitivity.json" in err
+    assert not out.exists()
+
+
 def test_instances_beyond_memory_refused_before_any_work(tmp_path, capsys):
     # sized for the largest call: a group's scenarios run as one batch on its merged program
     out = tmp_path / "never"

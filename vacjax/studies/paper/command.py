@@ -55,6 +55,9 @@ def register(sub) -> None:
     p.add_argument("--quick", action="store_true",
                    help="few instances, short horizons (CI smoke run; verdicts not meaningful)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--sensitivity", default=None, metavar="JSON",
+                   help="a `vacjax sensitivity` result (sensitivity.json) whose deciding-"
+                        "assumption statements REPORT.md gives per claim")
     from vacjax.studies import figures
 
     figures.add_format_argument(p)
@@ -71,10 +74,26 @@ def main(args) -> int:
         raise config_lib.ConfigError(f"--seed {args.seed!r}: expected an integer in [0, 2**63)")
     from vacjax import outputs
 
+    args.sensitivity_result = _sensitivity(args.sensitivity)
     n_record = min(args.record, n)
     out = outputs.check_dir(args.out)
     with outputs.exclusive(out, "paper output"):
         return _main_locked(args, n, n_record, out)
+
+
+def _sensitivity(path) -> dict | None:
+    """The sensitivity result at ``path`` (None: none given), checked before any work."""
+    if path is None:
+        return None
+    p = pathlib.Path(path)
+    try:
+        data = json.loads(p.read_text())
+        data["meta"]["spec_path"], data["claims"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise config_lib.ConfigError(
+            f"--sensitivity {str(p)!r}: expected the sensitivity.json that `vacjax "
+            f"sensitivity` writes ({type(e).__name__}: {e})") from None
+    return data
 
 
 def _gallery_jobs(out: pathlib.Path, results, cfgs, fmt, dpi: int, reading: str) -> list:
@@ -139,7 +158,8 @@ def _main_locked(args, n: int, n_record: int, out: pathlib.Path) -> int:
                   f"{TRACKS} m/s (10 % of ẋ_max); \"overshoots\" = overspeed_max > {OVERSHOOT} "
                   f"m/s; position tracking = RMS < {POS_TRACKS} m.")
     verdicts = readings.write_report(out, results, claims, ablation, meta, SUMMARY_METRICS,
-                                     UNITS, bootstrap_ci, FIG17, thresholds)
+                                     UNITS, bootstrap_ci, FIG17, thresholds,
+                                     sensitivity=args.sensitivity_result)
     (out / "verdicts.json").write_text(json.dumps(
         {"meta": meta, "claims": verdicts}, indent=1, default=float) + "\n")
     for cid, v in verdicts.items():

@@ -150,7 +150,16 @@ def _fmt(x) -> str:
 
 def _tests(rows) -> str:
     return "<br>".join(md_cell(f"{r['label']}: {_fmt(r['mean'])} [{_fmt(r['lo'])}, "
-                               f"{_fmt(r['hi'])}] {r['unit']} — {r['status']}") for r in rows)
+                               f"{_fmt(r['hi'])}] {r['unit']} — {r['status']}"
+                               + _margin(r)) for r in rows)
+
+
+def _margin(r) -> str:
+    """' (equivalence margin ±m, TOST p = …)' for a test with an equivalence margin."""
+    if r.get("margin") is None or r.get("p_equivalence") is None:
+        return ""
+    return (f" (equivalence margin ±{_fmt(r['margin'])} {r['unit']}, TOST p = "
+            f"{_fmt(r['p_equivalence'])})")
 
 
 SUMMARY_METRICS = ("vel_rmse", "vel_p95_abs", "pos_rmse", "ref_pos_rmse", "chatter_tv",
@@ -174,7 +183,7 @@ def _failed(x) -> str:
 
 
 def write_report(out: pathlib.Path, results, claims, ablation, meta, summary_metrics, units,
-                 bootstrap_ci, fig17, thresholds) -> dict[str, Any]:
+                 bootstrap_ci, fig17, thresholds, sensitivity=None) -> dict[str, Any]:
     """REPORT.md: verdicts under both readings with CIs, the deciding factors, every scenario's
     medians under both readings. Returns {claim: {reading: verdict and tests}}."""
     verdicts: dict[str, Any] = {}
@@ -210,11 +219,17 @@ def write_report(out: pathlib.Path, results, claims, ablation, meta, summary_met
         "reading's 1-kHz samples keep: ×√10 per sample, the same in-band noise in both "
         "readings), accelerometer noise U(0.05, 0.2) m/s², and in the experiment-like "
         "reading friction × U(0.5, 1.5). Statistic: mean with a 95 % percentile-bootstrap CI. A test "
-        "*holds* when its whole CI is on the claimed side; a claim holds when all its tests do.",
+        "*holds* when its whole CI is on the claimed side; a claim holds when all its tests do. "
+        "A test with an equivalence margin (C7's chatter differences: 1 % of Fig. 7's chatter_tv, "
+        "below what float32 rounding and the noise draws resolve) reads *no measurable "
+        "difference* when two one-sided t-tests (TOST, 5 %) put its mean within the margin; a "
+        "claim whose other tests hold then reads so too.",
         "",
         "## Verdicts",
         "",
-        "| claim | figures | idealised | experiment-like | deciding factor (ablation) |",
+        "| claim | figures | idealised | experiment-like | "
+        + ("deciding assumptions (sensitivity study) |" if sensitivity else
+           "deciding factor (ablation) |"),
         "|---|---|---|---|---|",
     ]
     for cid in ids:
@@ -231,6 +246,10 @@ def write_report(out: pathlib.Path, results, claims, ablation, meta, summary_met
             dec = "not a sensor/actuator/friction effect (Figs. 1–8: no sensor model)"
         else:
             dec = ""
+        if sensitivity and cid in sensitivity["claims"]:
+            dec = sensitivity["claims"][cid]["statement"]
+            verdicts[cid]["sensitivity"] = {k: sensitivity["claims"][cid][k] for k in (
+                "statement", "deciding_factor", "ranking", "held_fraction")}
         lines.append(f"| **{cid}** {md_cell(c.text)} | {md_cell(c.figures)} | "
                      f"**{v['idealised']}** | **{v['experiment-like']}** | {md_cell(dec)} |")
     for rd in READINGS:
@@ -239,6 +258,16 @@ def write_report(out: pathlib.Path, results, claims, ablation, meta, summary_met
         for cid in ids:
             _, verdict, rows = by_reading[rd][cid]
             lines.append(f"| **{cid}** ({md_cell(verdict)}) | {_tests(rows)} |")
+    if sensitivity:
+        sm = sensitivity["meta"]
+        lines += ["", "## Deciding assumptions", "",
+                  f"From `vacjax sensitivity {sm['spec_path']}`"
+                  f"{' --quick' if sm['quick'] else ''} (Morris screening of "
+                  f"{len(sm['spec']['factors'])} factors, Sobol' indices of "
+                  f"{', '.join(sm['sobol_factors']) or 'none'}; {sm['spec']['instances']} "
+                  f"instances per point; commit {sm['commit'] or '?'}, sources "
+                  f"{sm['source_digest']}; docs/sensitivity.md):", ""]
+        lines += [f"* {md_cell(c['statement'])}" for c in sensitivity["claims"].values()]
     if ablation:
         lines += ["", "## Ablations", "",
                   "Each factor of the experiment-like set reverted to ideal alone; the verdict of "

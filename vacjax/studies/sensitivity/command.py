@@ -4,14 +4,12 @@ then Sobol' first- and total-order indices of the few that matter (docs/sensitiv
 
 from __future__ import annotations
 
-import json
 import pathlib
 import sys
 import time
 
 import numpy as np
 
-from vacjax.setup import config as config_lib
 
 DEFAULT_SPEC = "sweeps/sensitivity.toml"
 
@@ -107,7 +105,8 @@ def run(spec, out: pathlib.Path, progress: bool = True, log=None) -> int:
 
     # --- deciding factors, region, outputs ----------------------------------------------------
     for cid in spec.claims:
-        claims[cid].update(sens_out.deciding(cid, claims[cid], factors, U_m, sobol_factors, U_s))
+        claims[cid].update(sens_out.deciding(cid, claims[cid], factors, U_m, sobol_factors, U_s,
+                                             dt=min(c["sim.dt"] for c in ev.cfgs.values())))
     tp = ev.throughput
     meta = dict(
         spec=spec.to_dict(), spec_path=spec.path, spec_sha256=spec.digest, seed=spec.seed,
@@ -128,18 +127,3 @@ def run(spec, out: pathlib.Path, progress: bool = True, log=None) -> int:
     return 0
 
 
-def dumps(obj) -> str:
-    return json.dumps(obj, indent=1, default=_default) + "\n"
-
-
-def _default(x):
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, tuple):
-        return list(x)
-    raise TypeError(f"not JSON: {type(x)}")
-
-
-__all__ = ["register", "main", "run", "DEFAULT_SPEC", "config_lib"]

@@ -5,6 +5,7 @@ verdict over each claim's two top factors (verdict_maps.png)."""
 
 from __future__ import annotations
 
+import json
 import math
 import pathlib
 from typing import Any
@@ -21,13 +22,27 @@ def _fmt(x: float) -> str:
     return f"{x:.3g}" if x == 0 or abs(x) >= 1e-3 else f"{x:.2e}"
 
 
-def _value_text(f, u: float) -> str:
+def _run_value(f, u: float, dt: float):
+    """The value a point at ``u`` ran with (latencies in whole steps of ``dt``)."""
+    from .spec import _snap
+
     v = f.value(u)
+    return v if isinstance(v, str) or f.relative else _snap(f.base_key, v, dt)
+
+
+def _value_text(f, u: float, dt: float = 1e-3) -> str:
+    v = _run_value(f, u, dt)
     return str(v) if isinstance(v, str) else f"{_fmt(v)}{' ' + f.units if f.units else ''}"
 
 
-def deciding(cid: str, c: dict, factors, U_m, sobol_factors, U_s) -> dict[str, Any]:
-    """The claim's deciding factor, its verdict region and the one-line statement."""
+def _text(f, v) -> str:
+    return str(v) if isinstance(v, str) else f"{_fmt(v)}{' ' + f.units if f.units else ''}"
+
+
+def deciding(cid: str, c: dict, factors, U_m, sobol_factors, U_s,
+             dt: float = 1e-3) -> dict[str, Any]:
+    """The claim's deciding factor, its verdict region and the one-line statement (the
+    threshold on the values the points ran with: ``dt`` the scenarios' step)."""
     by_key = {f.key: f for f in factors}
     top = c["ranking"][0]
     f = by_key[top]
@@ -37,7 +52,10 @@ def deciding(cid: str, c: dict, factors, U_m, sobol_factors, U_s) -> dict[str, A
     if U_s is not None and top in [g.key for g in sobol_factors]:
         u += list(U_s[:, [g.key for g in sobol_factors].index(top)])
         ok += list(c["held_sobol"])
-    u, ok = np.asarray(u), np.asarray(ok, bool)
+    ok = np.asarray(ok, bool)
+    ran = [_run_value(f, x, dt) for x in u]
+    levels = list(f.levels)
+    u = np.asarray([levels.index(v) for v in ran] if f.discrete else ran, float)
     n, k = ok.size, int(ok.sum())
     mor = c["morris"][top]
     influence = f"μ* {_fmt(mor['mu_star'])} ± {_fmt(mor['mu_star_conf'])}"
@@ -63,13 +81,17 @@ def deciding(cid: str, c: dict, factors, U_m, sobol_factors, U_s) -> dict[str, A
     elif split["agree"] >= AGREE:
         at = split["last_held"]
         if f.discrete:
-            held_levels = sorted({f.value(x) for x in u[ok]}, key=str)
+            held_levels = sorted({levels[int(x)] for x in u[ok]}, key=str)
             text = (f"{cid} holds for {top} = {', '.join(map(str, held_levels))} "
                     f"({split['agree']:.0%} of {n} points agree)")
         else:
-            rel = "≤" if split["holds"] == "below" else "≥"
-            other = "above" if split["holds"] == "below" else "below"
-            text = (f"{cid} holds for {top} {rel} {_value_text(f, at)} and fails {other} "
+            below = split["holds"] == "below"
+            rel, other = ("≤", "above") if below else ("≥", "below")
+            fails = u[~ok]
+            fails = fails[fails > split["at"]] if below else fails[fails < split["at"]]
+            first = (f" (from {_text(f, fails.min() if below else fails.max())})"
+                     if fails.size else "")
+            text = (f"{cid} holds for {top} {rel} {_text(f, at)} and fails {other}{first} "
                     f"({split['agree']:.0%} of {n} points agree; {influence})")
         text += f"; {f.paper}"
     else:
@@ -80,9 +102,21 @@ def deciding(cid: str, c: dict, factors, U_m, sobol_factors, U_s) -> dict[str, A
                 points=n, region=region)
 
 
-def write(out: pathlib.Path, meta, claims, factors, U_m, sobol_factors, U_s) -> None:
-    from .command import dumps
+def dumps(obj) -> str:
+    return json.dumps(obj, indent=1, default=_default) + "\n"
 
+
+def _default(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, tuple):
+        return list(x)
+    raise TypeError(f"not JSON: {type(x)}")
+
+
+def write(out: pathlib.Path, meta, claims, factors, U_m, sobol_factors, U_s) -> None:
     (out / "sensitivity.json").write_text(dumps({"meta": meta, "claims": claims}))
     np.savez_compressed(
         out / "samples.npz", morris_u=U_m,
@@ -91,7 +125,7 @@ def write(out: pathlib.Path, meta, claims, factors, U_m, sobol_factors, U_s) -> 
         **{f"{cid}/held_morris": np.asarray(c["held_morris"]) for cid, c in claims.items()})
     _markdown(out, meta, claims, factors)
     _bars(out / "indices.png", claims, factors)
-    _maps(out / "verdict_maps.png", claims, factors, U_m)
+    _maps(out / "verdict_maps.png", claims, factors, U_m, sobol_factors, U_s)
 
 
 def _markdown(out, meta, claims, factors) -> None:
@@ -150,7 +184,8 @@ def _bars(path, claims, factors) -> None:
 
     plt = figures.pyplot()
     cols, rows = _grid(len(claims))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.6 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.6 * rows), squeeze=False,
+                             layout="constrained")
     keys = [f.key for f in factors]
     for ax, (cid, c) in zip(axes.flat, claims.items()):
         mu = np.array([c["morris"][k]["mu_star"] for k in keys])
@@ -172,23 +207,29 @@ def _bars(path, claims, factors) -> None:
     for ax in list(axes.flat)[len(claims):]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=5, loc="lower right")
-    fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def _maps(path, claims, factors, U_m) -> None:
+def _maps(path, claims, factors, U_m, sobol_factors, U_s) -> None:
     from vacjax.studies import figures
 
     plt = figures.pyplot()
     cols, rows = _grid(len(claims))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 2.7 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 2.8 * rows), squeeze=False,
+                             layout="constrained")
     keys = [f.key for f in factors]
+    skeys = [f.key for f in sobol_factors]
     by_key = {f.key: f for f in factors}
     for ax, (cid, c) in zip(axes.flat, claims.items()):
         a, b = c["ranking"][:2]
-        frac = analysis.binned(U_m[:, keys.index(a)], U_m[:, keys.index(b)],
-                               np.asarray(c["held_morris"], bool), BINS)
+        x, y = U_m[:, keys.index(a)], U_m[:, keys.index(b)]
+        ok = np.asarray(c["held_morris"], bool)
+        if U_s is not None and a in skeys and b in skeys:  # the Sobol' points vary both too
+            x = np.concatenate([x, U_s[:, skeys.index(a)]])
+            y = np.concatenate([y, U_s[:, skeys.index(b)]])
+            ok = np.concatenate([ok, np.asarray(c["held_sobol"], bool)])
+        frac = analysis.binned(x, y, ok, BINS)
         im = ax.imshow(frac, origin="lower", extent=(0, 1, 0, 1), vmin=0, vmax=1,
                        cmap="RdYlGn", aspect="auto")
         ticks = [0, 0.5, 1]
@@ -196,9 +237,10 @@ def _maps(path, claims, factors, U_m) -> None:
         ax.set_yticks(ticks, labels=[_value_text(by_key[b], t) for t in ticks], fontsize=6)
         ax.set_xlabel(a, fontsize=7)
         ax.set_ylabel(b, fontsize=7)
-        ax.set_title(f"{cid}: fraction of points where it holds", fontsize=7)
+        ax.set_title(f"{cid}: fraction of points held", fontsize=7)
     for ax in list(axes.flat)[len(claims):]:
         ax.axis("off")
-    fig.colorbar(im, ax=list(axes.flat)[:len(claims)], shrink=0.6)
+    fig.colorbar(im, ax=list(axes.flat)[:len(claims)], shrink=0.6,
+                 label="fraction of sample points where the claim holds (white: none)")
     fig.savefig(path, dpi=110)
     plt.close(fig)

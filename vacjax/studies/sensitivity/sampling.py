@@ -49,6 +49,10 @@ def sobol_indices(names, Y: np.ndarray, seed: int) -> dict:
     """{name: (S1, its CI half-width, ST, its CI half-width)} of ``Y`` over the design."""
     from SALib.analyze import sobol
 
+    Y = np.asarray(Y, float)
+    if not np.std(Y) > 0:  # an output that does not vary has no variance to apportion
+        nan = float("nan")
+        return {n: dict(S1=nan, S1_conf=nan, ST=nan, ST_conf=nan) for n in names}
     res = sobol.analyze(problem(names), np.asarray(Y, float), calc_second_order=False,
                         num_resamples=RESAMPLES, conf_level=CONFIDENCE, seed=seed)
     return {n: dict(S1=float(res["S1"][i]), S1_conf=float(res["S1_conf"][i]),
