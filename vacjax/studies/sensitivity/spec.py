@@ -355,7 +355,7 @@ def _snap(key: str, value, dt: float):
         return round(value / dt) * dt
     if key == "sensor.ft_rate_hz" and value:
         return 1.0 / (max(1, round(1.0 / (value * dt))) * dt)
-    if config_lib.SCHEMA[key].kind == "int":
+    if key in config_lib.SCHEMA and config_lib.SCHEMA[key].kind == "int":
         return int(round(value))
     return value
 
