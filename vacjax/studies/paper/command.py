@@ -23,6 +23,26 @@ from .run import (QUICK_DPI, QUICK_INSTANCES, batch_recordings, check_memory, lo
                   run_all)
 
 
+# The sources whose code makes REPORT.md and verdicts.json: every module the paper run imports
+# (tests/test_paper.py checks the list covers them) and the models it loads. Their digest is
+# recorded with the results, and a test compares a committed report's with today's.
+SOURCES = (
+    "__init__.py", "api.py", "cf.py", "compile_progress.py", "errors.py", "lazy.py",
+    "outputs.py", "provenance.py", "types.py", "xla_flags.py",
+    "control/*.py", "plant/*.py", "plant/**/*.py", "sim/*.py", "setup/*.py",
+    "setup/scenarios/*.py", "studies/__init__.py", "studies/paper/*.py", "studies/stats.py",
+    "studies/figures.py", "studies/heatmap.py", "studies/labels.py", "studies/sharding.py",
+    "studies/sweep/*.py", "data/*.json", "data/models/*.xml",
+)
+REGENERATE = "python -m vacjax paper --out sweeps/paper"
+
+
+def sources() -> dict[str, object]:
+    """The digest of :data:`SOURCES` as the results record it."""
+    return {**provenance.files_digest(SOURCES), "patterns": list(SOURCES),
+            "regenerate": REGENERATE}
+
+
 def register(sub) -> None:
     p = sub.add_parser("paper", help="reproduce the paper: figure gallery + claims C1–C14 over "
                                      "randomised instances (REPORT.md)")
@@ -35,6 +55,9 @@ def register(sub) -> None:
     p.add_argument("--quick", action="store_true",
                    help="few instances, short horizons (CI smoke run; verdicts not meaningful)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--sensitivity", default=None, metavar="JSON",
+                   help="a `vacjax sensitivity` result (sensitivity.json) whose deciding-"
+                        "assumption statements REPORT.md gives per claim")
     from vacjax.studies import figures
 
     figures.add_format_argument(p)
@@ -51,10 +74,26 @@ def main(args) -> int:
         raise config_lib.ConfigError(f"--seed {args.seed!r}: expected an integer in [0, 2**63)")
     from vacjax import outputs
 
+    args.sensitivity_result = _sensitivity(args.sensitivity)
     n_record = min(args.record, n)
     out = outputs.check_dir(args.out)
     with outputs.exclusive(out, "paper output"):
         return _main_locked(args, n, n_record, out)
+
+
+def _sensitivity(path) -> dict | None:
+    """The sensitivity result at ``path`` (None: none given), checked before any work."""
+    if path is None:
+        return None
+    p = pathlib.Path(path)
+    try:
+        data = json.loads(p.read_text())
+        data["meta"]["spec_path"], data["claims"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise config_lib.ConfigError(
+            f"--sensitivity {str(p)!r}: expected the sensitivity.json that `vacjax "
+            f"sensitivity` writes ({type(e).__name__}: {e})") from None
+    return data
 
 
 def _gallery_jobs(out: pathlib.Path, results, cfgs, fmt, dpi: int, reading: str) -> list:
@@ -109,15 +148,18 @@ def _main_locked(args, n: int, n_record: int, out: pathlib.Path) -> int:
                                args.seed, args.quick, log, together=batch_recordings())
     drawing.wait()
     log(f"  ablation and figures {time.perf_counter() - t0:.1f} s")
+    prov = provenance.provenance()
     meta = dict(instances=n, recorded=n if args.quick else n_record, seed=args.seed,
                 format=args.format,
                 quick=args.quick, wall_s=time.perf_counter() - t_start,
-                device=f"{provenance.device()} ({provenance.provenance()['host']})")
+                device=f"{provenance.device()} ({prov['host']})",
+                commit=provenance.commit(), versions=prov["versions"], sources=sources())
     thresholds = ("Thresholds used by absolute tests: \"tracks\" = vel_rmse < "
                   f"{TRACKS} m/s (10 % of ẋ_max); \"overshoots\" = overspeed_max > {OVERSHOOT} "
                   f"m/s; position tracking = RMS < {POS_TRACKS} m.")
     verdicts = readings.write_report(out, results, claims, ablation, meta, SUMMARY_METRICS,
-                                     UNITS, bootstrap_ci, FIG17, thresholds)
+                                     UNITS, bootstrap_ci, FIG17, thresholds,
+                                     sensitivity=args.sensitivity_result)
     (out / "verdicts.json").write_text(json.dumps(
         {"meta": meta, "claims": verdicts}, indent=1, default=float) + "\n")
     for cid, v in verdicts.items():
