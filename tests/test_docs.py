@@ -250,3 +250,29 @@ def test_readme_main_job_is_the_default_scenario():
     assert args.command == "simulate" and args.out == "out/simulate"
     assert args.scenario in (None, DEFAULT_SCENARIO)
     assert f"`{DEFAULT_SCENARIO}`" in (ROOT / "README.md").read_text().split("## Set up")[1]
+
+
+def test_every_declared_floor_is_pinned_for_the_floors_job():
+    # .ci/floors installs .ci/floors.txt: each direct dependency's lower bound in pyproject.toml
+    # (dependencies and the test extra) must be pinned there at that version
+    import re
+    import tomllib
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    declared = {}
+    for req in project["dependencies"] + project["optional-dependencies"]["test"]:
+        m = re.fullmatch(r"([A-Za-z0-9_.-]+)>=([^,<]+)(,<.*)?", req.replace(" ", ""))
+        assert m, f"{req!r}: expected name>=floor"
+        declared[m.group(1).lower().replace("_", "-")] = m.group(2)
+    pins = {}
+    for line in (ROOT / ".ci" / "floors.txt").read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            name, version = line.split("==")
+            pins[name.lower().replace("_", "-")] = version
+    norm = lambda v: tuple(int(p) for p in v.split("."))  # 1.4 == 1.4.0
+    for name, floor in declared.items():
+        assert name in pins, f"{name} >= {floor} is not pinned in .ci/floors.txt"
+        a, b = norm(floor), norm(pins[name])
+        n = max(len(a), len(b))
+        assert a + (0,) * (n - len(a)) == b + (0,) * (n - len(b)), (name, floor, pins[name])
