@@ -190,7 +190,9 @@ def test_bad_arm_file_one_line_exit_2(case, tmp_path, capsys):
         assert not out.exists()
 
 
-COMPARE = SWEEP.replace('"controller.delta_scale" = [0.5, 1.0]\n', "") + """
+# paper-fig5-proposed: no acceleration feedback, which the computed-torque law does not take
+COMPARE = SWEEP.replace('"controller.delta_scale" = [0.5, 1.0]\n', "").replace(
+    "paper-fig8-leading", "paper-fig5-proposed") + """
 [compare]
 baseline = "smc"
 metrics = ["vel_rmse", "chatter_tv"]

@@ -207,19 +207,23 @@ def _strip_assets(spec: mujoco.MjSpec, path: pathlib.Path) -> tuple[str, ...]:
     meshes = {m.name: m for m in spec.meshes}
     present = lambda m: not m.file.startswith("package://") and (folder / m.file).is_file()
     keep = set()
+    # inertiafromgeom="true": every body's inertia comes from its geoms, <inertial> or not
+    from_geoms = spec.compiler.inertiafromgeom == mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_TRUE
     for body in spec.bodies:
-        if body.name == "world" or body.explicitinertial:
+        if body.name == "world" or (body.explicitinertial and not from_geoms):
             continue
         geoms = list(body.geoms)
         mesh = [g for g in geoms if g.type == mujoco.mjtGeom.mjGEOM_MESH]
-        if mesh and len(mesh) == len(geoms) and (body.joints or body.bodies):
+        if mesh and (len(mesh) == len(geoms) or from_geoms) and (body.joints or body.bodies):
             absent = [g.meshname for g in mesh if g.meshname in meshes
                       and not present(meshes[g.meshname])]
             if absent:
+                why, fix = (("compiler inertiafromgeom='true'", "set inertiafromgeom='auto'")
+                            if from_geoms else ("no <inertial>", "give the body an <inertial>"))
                 raise ConfigError(
-                    f"sim.model = {str(path)!r}: body {body.name!r} has no <inertial> and its "
-                    f"mass would come from mesh {absent[0]!r}, whose file is absent "
-                    f"({meshes[absent[0]].file}); give the body an <inertial>")
+                    f"sim.model = {str(path)!r}: body {body.name!r} has {why} and its mass "
+                    f"would come from mesh {absent[0]!r}, whose file is absent "
+                    f"({meshes[absent[0]].file}); {fix}")
             keep.update(g.meshname for g in mesh)
     n_geom = 0
     for g in list(spec.geoms):
@@ -341,7 +345,9 @@ def _load(source: str, site: str, payload: float) -> tuple[mujoco.MjModel, LoadR
     # the edit: off-chain joints held, what referred to them removed, keyframes on the chain
     chain_names = {mj0.joint(j).name for j in chain}
     removed = []
+    # the spec lists joints in the compiled order (depth-first over bodies, then in body order)
     spec_joints = list(spec.joints)
+    assert [j.name for j in spec_joints] == [mj0.joint(j).name for j in range(mj0.njnt)]
     held = tuple(jname(j) for j in held_ids)
     for j in held_ids:
         spec.delete(spec_joints[j])
