@@ -77,16 +77,18 @@ def test_planar_arm_simulate_every_output(arms, tmp_path, capsys):
     import xarray as xr
 
     out = tmp_path / "sim"
+    # named like a shipped model: its outputs must still be the file's (joint names, hash)
+    arm = (shutil.copy(arms["planar"][0], tmp_path / "gen3_planar3.xml"), arms["planar"][1])
     # the persistent compilation cache as the CLI uses it: the program depends on the file's
     # contents, not its path, so a warm cache skips the ~35 s compile
-    assert cli.main(["simulate", *_sets(arms["planar"], SHORT + [
+    assert cli.main(["simulate", *_sets(arm, SHORT + [
         "plant.mass_error_scale=0", "plant.friction_viscous=[]"]),
         "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     m = summary["metrics"]
     assert all(m[k] is not None for k in ("vel_rmse", "vel_max_abs", "chatter_tv"))
     assert m["diverged"] == 0 and m["vel_rmse"] < TRACK_TOL
-    assert summary["files"]["model"]["path"] == str(arms["planar"][0])
+    assert summary["files"]["model"]["path"] == str(arm[0])
     assert len(summary["files"]["model"]["sha256"]) == 64
     assert "bounds" in summary["arm"]["chosen"]
     ds = xr.open_dataset(out / "trajectory.nc", engine="h5netcdf")
@@ -169,6 +171,9 @@ BAD = {
     "ball joint": ("""<mujoco><worldbody><body name="a"><joint type="ball"/>
       <geom size=".05" mass="1"/><site name="handle"/></body></worldbody></mujoco>""",
                    "ball joint"),
+    "missing site": ("""<mujoco><worldbody><body name="a"><joint axis="0 0 1"/>
+      <geom size=".05" mass="1"/><site name="tip" pos=".2 0 0"/></body></worldbody></mujoco>""",
+                     "sites: tip"),  # the available sites are listed
     "negative limit": ("""<mujoco><worldbody><body name="a"><joint name="j" axis="0 0 1"/>
       <geom size=".05" mass="1"/><site name="handle" pos=".2 0 0"/></body></worldbody>
       <actuator><motor joint="j" ctrlrange="-3 -0.07"/></actuator></mujoco>""", "limit <= 0"),
