@@ -304,9 +304,10 @@ def fit_config(values: dict, flat, scenario_values, spec: ModelSpec, facts,
         if not values[key] and not user_set(key) and any(v):
             values[key] = tuple(v)
             chosen[key] = f"the file's joint {attr} {list(v)}"
+    # the configured error at plant.mass_error_scale = 1: the bounds are the controller's
+    # design, fixed while a sweep scales the error (they do not follow the knob they test)
     true = np.asarray(values["plant.true_masses"] or facts.nominal_masses, float)
     model = np.asarray(values["plant.model_masses"] or true, float)
-    model = true * (model / true) ** values["plant.mass_error_scale"]
     b = _bounds_cache(spec, tuple(true), tuple(model), tuple(values["admittance.xdot_max"]),
                       tuple(values["sim.q0"] or spec.q0))
     kept = []
