@@ -11,6 +11,11 @@ world axis, task = the two in-plane translations and the rotation about that axi
 the 6-D task of :data:`MODEL_SPECS["gen3"]`), ``q0`` (default posture, rad; empty: the model's
 first keyframe, else its qpos0), ``links`` (body names whose masses vary; empty: every body with
 a joint) and ``payload`` (kg, a point mass welded at the site).
+
+:func:`fit_config` fits a configuration written for a shipped arm (a scenario) to the user's:
+posture from the file, the file's joint friction, a shipped arm's masses as their error ratio,
+and δ_H, δ_S, δ_G measured on the arm (:func:`size_bounds`); :func:`input_files` records the
+model and force files' paths and sha256 for summary.json and a sweep's fingerprint.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import sys
 import mujoco
 import numpy as np
 
-from vacjax.plant.models import (  # noqa: F401 (re-exported)
+from vacjax.plant.models import (  # noqa: F401 (is_path, compile_model re-exported)
     ModelSpec, compile_model, is_path, load_mj_model, load_report, model_path)
 from vacjax.errors import ConfigError
 
