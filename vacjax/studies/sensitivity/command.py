@@ -4,6 +4,7 @@ then Sobol' first- and total-order indices of the few that matter (docs/sensitiv
 
 from __future__ import annotations
 
+import hashlib
 import pathlib
 import sys
 import time
@@ -110,6 +111,9 @@ def run(spec, out: pathlib.Path, progress: bool = True, log=None) -> int:
     tp = ev.throughput
     meta = dict(
         spec=spec.to_dict(), spec_path=spec.path, spec_sha256=spec.digest, seed=spec.seed,
+        # the scenarios' configurations as run (before the factors): the study's other input
+        scenarios_sha256=hashlib.sha256("".join(
+            f"[{n}]\n{c.to_toml()}" for n, c in ev.cfgs.items()).encode()).hexdigest(),
         quick=spec.quick, scenarios=list(ev.cfgs), experiment_like=sorted(ev.exp),
         source_digest=provenance.source_digest(), commit=provenance.commit(),
         provenance=provenance.provenance(), wall_s=time.perf_counter() - t_start,

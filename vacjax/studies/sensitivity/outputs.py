@@ -148,7 +148,7 @@ def _markdown(out, meta, claims, factors) -> None:
         "bootstrap).", "",
         "## Deciding factors", ""]
     for cid, c in claims.items():
-        lines.append(f"* **{cid}** — {c['statement']}")
+        lines.append(f"* {c['statement']}")
     lines += ["", "## Factors", "", "| factor | range | source | the paper |", "|---|---|---|---|"]
     for f in factors:
         span = (", ".join(map(str, f.levels)) if f.discrete
