@@ -124,12 +124,14 @@ def test_idealised_ft_noise_has_the_experiment_like_density():
 
 
 def test_paper_sources_cover_the_modules_it_imports():
+    import importlib
     import pathlib
     import sys
 
     import vacjax
     from vacjax.studies.paper import command
-    from vacjax.studies.paper import run as _run  # noqa: F401  (the run's own imports)
+
+    importlib.import_module("vacjax.studies.paper.run")  # the run's own imports
 
     root = pathlib.Path(vacjax.__file__).parent
     covered = {p for pat in command.SOURCES for p in root.glob(pat)}

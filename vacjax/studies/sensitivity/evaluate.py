@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
-import sys
 import time
 from typing import Any, Callable
 
@@ -216,6 +215,3 @@ class Evaluator:
         self.throughput.programs = len({id(f) for f in out}) + self.throughput.programs
         return out
 
-
-def _warn(text: str) -> None:
-    print(text, file=sys.stderr)
