@@ -151,3 +151,57 @@ def small_store(small_spec, tmp_path_factory):
     store = tmp_path_factory.mktemp("sweep") / "full.zarr"
     sweep.run_sweep(small_spec, store, progress=False)
     return store
+
+
+# The default run stays within five minutes on a 2-core CPU with an empty compilation cache:
+# these tests each compile programs of their own for ~5 s or more there, and a cheaper test of
+# the default run covers the same code path (the planar golden scenarios hold the step bit for
+# bit; the 7-DoF arm's dynamics are held to MuJoCo C). They run in the slow stage
+# (`pytest -m slow`, CI's second stage). Node ids, matched as prefixes.
+SLOW_STAGE = (
+    # golden scenarios: the 7-DoF arm and the variants of a planar path another one covers
+    *(f"tests/test_golden.py::test_scenario_matches_reference_bit_for_bit[{name}]" for name in (
+        "gen3-spatial-following", "gen3-spatial-leading", "paper-fig18", "human-reach",
+        "paper-fig14", "paper-fig13", "paper-fig8-following-noafc", "paper-fig8-leading",
+        "paper-fig5-constant", "paper-fig1f", "paper-fig3b", "paper-fig2", "paper-fig3c")),
+    "tests/test_sweep.py::test_traced_options_sweep_equals_one_program_per_option",
+    "tests/test_sweep.py::test_dry_run_prints_plan_and_creates_nothing",
+    "tests/test_sweep.py::test_a_failure_launching_the_next_call_keeps_the_current_one",
+    "tests/test_sweep.py::test_a_subset_of_metrics_matches_the_full_program",
+    "tests/test_store.py::test_lanes_that_wrap_keep_the_bits",
+    "tests/test_store.py::test_chunk_size_does_not_change_results[1]",
+    "tests/test_human.py::test_new_keys_batch_under_vmap",
+    "tests/test_human.py::test_oscillation_index_relaxed_vs_stiff",
+    "tests/test_human.py::test_ft_samples_of_the_human_are_held_and_late",
+    "tests/test_human.py::test_torque_latency_with_the_human",
+    "tests/test_paper.py::test_recordings_batched_per_program_equal_one_by_one",
+    "tests/test_law.py::test_super_twisting_chatters_less_than_the_sign_law_at_equal_tracking",
+    "tests/test_law.py::test_admittance_ct_error_grows_with_the_mass_error",
+    "tests/test_law.py::test_fixed_admittance_with_ft_smoothing_and_ideal_inner_loop",
+    "tests/test_bench.py::test_cpu_devices_shard_the_closed_loop_and_the_physics",
+    "tests/test_bench.py::test_the_closed_loop_runs_a_sweeps_program",
+    "tests/test_bench.py::test_roofline_reports_cost_bandwidth_and_the_ceilings_they_imply",
+    "tests/test_bench.py::test_step_cost_is_per_instance",
+    "tests/test_options.py::test_traced_options_equal_each_rows_static_program[names1",
+    "tests/test_options.py::test_traced_options_equal_each_rows_static_program[names2",
+    "tests/test_plant.py::test_every_matrix_product_of_the_closed_loop_asks_for_full_float32",
+    "tests/test_plant.py::test_per_instance_masses_match_compiled_models_and_loop[gen3]",
+    "tests/test_fidelity.py::test_rows_bound_meets_reaching_on_every_row",
+    "tests/test_fidelity.py::test_friction_only_dissipates",
+    "tests/test_own_arm.py::test_dynamics_equal_mujoco_c[chain-gen3_menagerie]",
+    "tests/test_own_arm.py::test_dynamics_equal_mujoco_c[mjx-gen3_menagerie]",
+    "tests/test_own_arm.py::test_dynamics_equal_mujoco_c[mjx-ur5e_dh]",
+    "tests/test_xla_flags.py::test_no_ynnpack_fusions_by_default_and_the_users_choice_wins",
+    "tests/test_xla_flags.py::test_cpu_devices_after_the_backend_started_change_nothing",
+    "tests/test_xla_flags.py::test_cpu_devices_one_per_core_unless_the_user_chose",
+    "tests/test_rollout.py::test_sub_batches_share_the_unbatched_fields_and_keep_each_lanes_bits",
+    "tests/test_spatial.py::test_null_space_torque_does_not_disturb_task",
+    "tests/test_spatial.py::test_exact_model_imposes_equivalent_acceleration_against_gravity",
+)
+
+
+@pytest.hookimpl(tryfirst=True)  # before `-m 'not slow'` deselects
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.nodeid.startswith(SLOW_STAGE):
+            item.add_marker(pytest.mark.slow)

@@ -11,18 +11,12 @@ the sample points as vmapped batches of randomised instances on few compiled pro
 
 from __future__ import annotations
 
-from vacjax import lazy
+import lazy_loader as _lazy_loader
 
-_API = {
-    "main": (".command", "main"),
-    "register": (".command", "register"),
-    "run": (".command", "run"),
-    "DEFAULT_SPEC": (".command", "DEFAULT_SPEC"),
-    "load_spec": (".spec", "load"),
-    "Factor": (".spec", "Factor"),
-    "Spec": (".spec", "Spec"),
-}
-
-__all__ = sorted(_API)
-
-__getattr__, __dir__ = lazy.namespace(__name__, globals(), _API)
+# The command registers without importing JAX; the study's modules load on first use.
+__getattr__, __dir__, __all__ = _lazy_loader.attach(
+    __name__,
+    submodules=["analysis", "command", "evaluate", "outputs", "sampling", "spec"],
+    submod_attrs={"command": ["DEFAULT_SPEC", "main", "register", "run"],
+                  "spec": ["Factor", "Spec", "load"]},
+)
