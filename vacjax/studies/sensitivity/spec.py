@@ -88,7 +88,8 @@ class Factor:
             return "×"
         if self.key in DENSITY_KEYS:
             return DENSITY_KEYS[self.key][0]
-        return config_lib.UNITS.get(self.base_key, "")
+        field = config_lib.SCHEMA.get(self.base_key)
+        return field.units if field is not None else ""
 
     def value(self, u: float):
         """The factor's value at ``u`` ∈ [0, 1] (a level: the ``u``-quantile's bin)."""

@@ -33,8 +33,8 @@ def axis_units(key: str | None) -> str:
     """Units of a config key, from the text after the last comma of its schema doc."""
     if key is None or key not in config_lib.SCHEMA:
         return ""
-    if key in config_lib.UNITS:
-        return config_lib.UNITS[key]
+    if config_lib.SCHEMA[key].units:
+        return config_lib.SCHEMA[key].units
     doc = config_lib.SCHEMA[key].doc
     if "," in doc:
         tail = doc.rsplit(",", 1)[1].strip()
