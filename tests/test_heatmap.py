@@ -73,7 +73,7 @@ def _mark_finished(path, plan, g):
     for cell in range(layout.n_cells):
         for block in range(layout.chunks_per_cell):
             region = layout.region(cell, block)
-            if np.all(np.isfinite(g["diverged"][region])):
+            if np.all(np.asarray(g["diverged"][region]) >= 0):  # -1: the fill, not written
                 digests = {m: sweep.chunk_digest(g[m][region]) for m in layout.metrics}
                 sweep._write_marker(path, cell, block, digests, 0, "test")
 
