@@ -318,3 +318,75 @@ def test_a_store_and_a_link_to_it_are_one_writer(tmp_path):
             with outputs.exclusive(real):
                 pass
     assert not outputs.lock_path(real).exists()
+
+
+# --- kill and resume of compare and tune outputs (slow: each run starts an interpreter and
+# compiles) -------------------------------------------------------------------------------------
+
+
+def _kill_when(cmd, ready, timeout=600.0):
+    import signal
+    import time
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    t0 = time.monotonic()
+    try:
+        while proc.poll() is None and time.monotonic() - t0 < timeout:
+            if ready():
+                proc.send_signal(signal.SIGKILL)
+                break
+            time.sleep(0.005)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+
+
+def _run(argv):
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    subprocess.run([sys.executable, "-m", "vacjax.cli", *argv], cwd=ROOT, env=env, check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _report_body(path):
+    # the "Run:" line quotes the command line (its --out): the rest must agree
+    return [l for l in path.read_text().splitlines() if not l.startswith("Run:")]
+
+
+@pytest.mark.slow
+def test_a_killed_compare_resumes_to_the_uninterrupted_result(tmp_path):
+    spec = _compare_spec(tmp_path)
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    _run(["compare", str(spec), "--out", str(whole), "--no-progress"])
+    marks = killed / "admittance-ct.zarr" / "_done"
+    _kill_when([sys.executable, "-m", "vacjax.cli", "compare", str(spec), "--out",
+                str(killed), "--no-progress"], lambda: marks.is_dir() and any(marks.iterdir()))
+    assert not (killed / "REPORT.md").exists()  # no half-written report
+    _run(["compare", str(spec), "--out", str(killed), "--no-progress"])
+    assert _report_body(killed / "REPORT.md") == _report_body(whole / "REPORT.md")
+    for law in ("smc", "admittance-ct"):
+        a, b = killed / f"{law}.zarr", whole / f"{law}.zarr"
+        for m in ("vel_rmse", "chatter_tv", "diverged"):
+            assert sorted(p.read_bytes() for p in (a / m).iterdir()) == \
+                sorted(p.read_bytes() for p in (b / m).iterdir()), (law, m)
+    assert sorted(p.name for p in killed.iterdir()) == sorted(p.name for p in whole.iterdir())
+
+
+@pytest.mark.slow
+def test_a_killed_tune_resumes_to_the_uninterrupted_result(tmp_path):
+    import json
+
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    _run(["tune", str(TUNE), "--out", str(whole), "--no-progress"])
+    _kill_when([sys.executable, "-m", "vacjax.cli", "tune", str(TUNE), "--out", str(killed),
+                "--no-progress"], lambda: any(killed.glob("**/*checkpoint*")))
+    _run(["tune", str(TUNE), "--out", str(killed), "--no-progress"])
+    import tomllib
+
+    # the gains (the header comment names the output directory)
+    assert tomllib.loads((killed / "gains.toml").read_text()) == \
+        tomllib.loads((whole / "gains.toml").read_text())
+    ev = [json.loads((d / "evaluation.json").read_text())["metrics"] for d in (killed, whole)]
+    assert ev[0] == ev[1]
