@@ -150,15 +150,19 @@ def _all_bytes(store) -> dict[str, bytes]:
             if p.is_file() and sweep.DONE_DIR not in p.parts}
 
 
-@pytest.mark.parametrize("damage", sorted(METADATA_DAMAGE))
-def test_metadata_damage_is_detected_refused_and_restored(damage, small_store, tmp_path,
-                                                         capsys):
-    from vacjax import cli
-    from vacjax.studies import heatmap as hm
-
+def _damaged_copy(small_store, tmp_path, damage):
     store = tmp_path / "damaged.zarr"
     shutil.copytree(small_store, store)
     METADATA_DAMAGE[damage](store)
+    return store
+
+
+@pytest.mark.parametrize("damage", sorted(METADATA_DAMAGE))
+def test_metadata_damage_is_detected_and_refused(damage, small_store, tmp_path, capsys):
+    from vacjax import cli
+    from vacjax.studies import heatmap as hm
+
+    store = _damaged_copy(small_store, tmp_path, damage)
     ver = sweep.verify_store(store)
     assert not ver.ok, f"{damage} not detected"
     assert cli.main(["verify", str(store)]) == 1
@@ -168,12 +172,39 @@ def test_metadata_damage_is_detected_refused_and_restored(damage, small_store, t
     with pytest.raises(hm.HeatmapError, match="fails verification"):
         hm.heatmap(str(store), x=axes[0], y=axes[1], metric="vel_rmse",
                    out=str(tmp_path / "h.png"), pool=True)
+    assert not (tmp_path / "h.png").exists()
+
+
+@pytest.mark.parametrize("damage", sorted(set(METADATA_DAMAGE) - {"stray_marker"}))
+def test_metadata_damage_is_restored_bit_for_bit_from_the_manifest(damage, small_store,
+                                                                 tmp_path):
+    from vacjax.studies.sweep import manifest
+
+    store = _damaged_copy(small_store, tmp_path, damage)
+    assert manifest.restore(store, (4, 2))
+    assert sweep.verify_store(store).ok
+    assert _all_bytes(store) == _all_bytes(small_store)
+
+
+def _repair_through_the_cli(damage, small_store, tmp_path, capsys):
+    from vacjax import cli
+
+    store = _damaged_copy(small_store, tmp_path, damage)
     capsys.readouterr()
     assert cli.main(["verify", str(store), "--repair", "--no-progress"]) == 0, \
         capsys.readouterr()
     assert sweep.verify_store(store).ok
     # every byte back: metadata and coordinates from the manifest, data recomputed
     assert _all_bytes(store) == _all_bytes(small_store)
+
+
+def test_a_stray_marker_is_removed_and_its_chunk_computed(small_store, tmp_path, capsys):
+    _repair_through_the_cli("stray_marker", small_store, tmp_path, capsys)
+
+
+@pytest.mark.parametrize("damage", sorted(set(METADATA_DAMAGE) - {"stray_marker"}))
+def test_verify_repair_restores_metadata_damage(damage, small_store, tmp_path, capsys):
+    _repair_through_the_cli(damage, small_store, tmp_path, capsys)
 
 
 def test_undamaged_store_verifies(small_store):
