@@ -181,7 +181,8 @@ SIM = ["simulate"]
     (["metrics.hf_cutoff=600"], ("metrics.hf_cutoff = 600", "Nyquist", "500 Hz")),
     (["controller.filter_fc=900"], ("controller.filter_fc = 900", "Nyquist")),
     (["sim.dt=0.01", "metrics.hf_cutoff=51"], ("metrics.hf_cutoff = 51", "50 Hz")),
-    (["actuator.bandwidth_hz=501"], ("actuator.bandwidth_hz = 501", "Nyquist")),
+    (["sim.dt=0.01", "controller.filter_fc=50"], ("controller.filter_fc = 50", "at or above",
+                                                  "expected below 50 Hz")),
     (["sim.record_every=100000"], ("sim.record_every = 100000", "longer than the run")),
 ])
 def test_simulate_keys_out_of_range(tmp_path, capsys, sets, words):

@@ -604,19 +604,22 @@ def _check_size(v: dict[str, Any]) -> None:
 
 
 def _check_nyquist(v: dict[str, Any]) -> None:
-    """Every cut-off below the Nyquist frequency 1/(2 sim.dt) of the step it is sampled at: a
-    discrete filter's pole beyond it aliases, and a chatter band above it is empty (chatter_hf
-    would read 0 whatever the controller does)."""
+    """Every cut-off of a sampled filter or band against the Nyquist frequency 1/(2 sim.dt): the
+    second-order low-pass is a prewarped bilinear transform, W = tan(π f_c Δt), which is
+    infinite at Nyquist and unstable beyond it; a chatter or oscillation band above Nyquist is
+    empty (chatter_hf would read 0 whatever the controller does). The first-order lags of the
+    accelerometer and the actuator are discretised exactly (e^{−2π f Δt}) and take any
+    bandwidth."""
     nyquist = 0.5 / v["sim.dt"]
-    cutoffs = {"metrics.hf_cutoff": True, "metrics.osc_cutoff": True,
-               "controller.filter_fc": "lowpass" in v["controller.filter"],
-               "sensor.accel_bandwidth_hz": v["sensor.accel_bandwidth_hz"] > 0,
-               "actuator.bandwidth_hz": v["actuator.bandwidth_hz"] > 0}
-    for key, used in cutoffs.items():
-        if used and v[key] > nyquist * (1 + 1e-9):
+    checks = (("metrics.hf_cutoff", True, False), ("metrics.osc_cutoff", True, False),
+              ("controller.filter_fc", "lowpass" in v["controller.filter"], True))
+    for key, used, strict in checks:
+        value = v[key]
+        if used and (value >= nyquist if strict else value > nyquist * (1 + 1e-9)):
             raise ConfigError(
-                f"{key} = {v[key]!r}: above the Nyquist frequency 1/(2 sim.dt) = {nyquist:g} Hz "
-                f"of sim.dt = {v['sim.dt']!r} s; expected at most {nyquist:g} Hz")
+                f"{key} = {value!r}: {'at or ' if strict else ''}above the Nyquist frequency "
+                f"1/(2 sim.dt) = {nyquist:g} Hz of sim.dt = {v['sim.dt']!r} s; expected "
+                f"{'below' if strict else 'at most'} {nyquist:g} Hz")
 
 
 def _is_bag(path: str) -> bool:
