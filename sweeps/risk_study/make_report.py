@@ -19,8 +19,9 @@ def main(out: pathlib.Path, dest: pathlib.Path) -> None:
     plt = figures.pyplot()
     ev = json.loads((out / "cvar" / "evaluation.json").read_text())
     shift = ev["shift"]
-    names = {"paper": "paper", "mean": "mean-tuned", "tuned": "CVaR-tuned"}
-    order = [g for g in ("paper", "mean", "tuned") if g in shift["gain_sets"]]
+    names = {"paper": "paper", "mean": "mean-tuned", "cvar_constrained": "CVaR + overspeed "
+             "constraint", "tuned": "CVaR-tuned"}
+    order = [g for g in names if g in shift["gain_sets"]]
     lines = ["# Risk study: paper vs mean-tuned vs CVaR-tuned gains (gen3_planar3, experiment-"
              "like reading)", "",
              "Produced by `sweeps/risk_study/run.sh` (specs in this folder; docs/tune.md, "
@@ -29,7 +30,8 @@ def main(out: pathlib.Path, dest: pathlib.Path) -> None:
     # loss curves
     with figures.style():
         fig, ax = plt.subplots(1, 1, figsize=(3.5, 2.4), constrained_layout=True)
-        for run, lab in (("mean", "mean objective"), ("cvar", "CVaR_0.25 + constraints")):
+        for run, lab in (("mean", "mean"), ("cvar_constrained", "CVaR$_{0.25}$ + overspeed ≤ 5 mm/s"),
+                         ("cvar", "CVaR$_{0.25}$")):
             ck = json.loads(str(np.load(out / run / "checkpoint.npz")["__meta__"]))
             h = ck["history"]
             y = [r.get("objective", r["loss"]) for r in h]
@@ -39,11 +41,13 @@ def main(out: pathlib.Path, dest: pathlib.Path) -> None:
         ax.legend(fontsize=7)
         figures.save(fig, dest / "loss", "png")
     lines += ["![loss curves](loss.png)", ""]
-    tr = ev["training"]
-    for c in tr.get("constraints", []):
-        lines.append(f"- CVaR run, constraint `{c['constraint']}`: {c['initial']:.4g} → "
-                     f"{c['final']:.4g} {c['units']} (worst training instance), "
-                     f"{'holds' if c['holds'] else 'violated'} at the returned gains.")
+    for run in ("cvar_constrained", "cvar"):
+        tr = json.loads((out / run / "evaluation.json").read_text())["training"]
+        for c in tr.get("constraints", []):
+            lines.append(f"- {run} run, constraint `{c['constraint']}`: {c['initial']:.4g} → "
+                         f"{c['final']:.4g} {c['units']} (worst training instance, step "
+                         f"{c['step']}), {'holds' if c['holds'] else 'violated'} at the "
+                         f"returned gains.")
     lines.append("")
     # per-distribution CVaR bars
     dists = list(shift["distributions"])
@@ -59,7 +63,8 @@ def main(out: pathlib.Path, dest: pathlib.Path) -> None:
                     shift["distributions"][d]["gain_sets"][g]["metrics"][k]["cvar"]
                     for d in dists]
                 vals = [np.nan if v is None else lab.scale * v for v in vals]
-                ax.bar(x + (j - 1) * 0.27, vals, 0.27, label=names[g])
+                w = 0.8 / len(order)
+                ax.bar(x + (j - (len(order) - 1) / 2) * w, vals, w, label=names[g])
             ax.set_xticks(x, ["training"] + [d.replace("_", "\n") for d in dists], fontsize=6)
             ax.set_title(f"{lab.text} CVaR$_{{{shift['alpha']:g}}}$", fontsize=7)
             unit = lab.shown_units if lab.shown_units not in ("", "1") else ""
@@ -98,7 +103,8 @@ def main(out: pathlib.Path, dest: pathlib.Path) -> None:
               "| shift | gains | status | failures / n | upper bound | per mode | run s |",
               "|---|---|---|---|---|---|---|"]
     for d in ("heavier_payload", "larger_model_error"):
-        for g, lab in (("paper", "paper"), ("mean", "mean-tuned"), ("cvar", "CVaR-tuned")):
+        for g, lab in (("paper", "paper"), ("mean", "mean-tuned"),
+                       ("cvar_constrained", "CVaR + overspeed constraint"), ("cvar", "CVaR-tuned")):
             p = out / f"cert_{d}_{g}" / "certificate.json"
             if not p.exists():
                 lines.append(f"| {d} | {lab} | not run | | | | |")

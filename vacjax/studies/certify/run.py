@@ -124,7 +124,7 @@ def run(spec: CertifySpec, out: pathlib.Path, *, progress: bool = True,
         stopped = None
         # futility: k failures already put the bound at the planned n above ε (a stop that can
         # only refuse, so it costs the certificate none of its confidence)
-        if bounds.upper_bound(k, spec.n_plan, beta) > eps:
+        if b + 1 < n_batches and bounds.upper_bound(k, spec.n_plan, beta) > eps:
             stopped = (f"stopped after {n} instances: {k} failure(s) already put the bound at "
                        f"the planned {spec.n_plan} instances above ε = {eps:g}")
         ck = {**ck, "values": values, "batches": b + 1, "stopped": stopped,

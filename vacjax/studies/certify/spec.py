@@ -182,7 +182,9 @@ def load_spec(source: str | os.PathLike | Mapping[str, Any],
                           f"{n_zero})")
     batch = certify["batch"]
     n_plan = -(-n_target // batch) * batch
-    text = json.dumps({"spec": raw, "overrides": list(overrides), "gains": (
-        pathlib.Path(gains_file).read_text() if gains_file else None)},
-        sort_keys=True, default=str)
+    # the gains by content, not by path: a moved study resumes, an edited gains file does not
+    text = json.dumps({"spec": {k: v for k, v in raw.items() if k != "gains"},
+                       "overrides": list(overrides),
+                       "gains": pathlib.Path(gains_file).read_text() if gains_file else None},
+                      sort_keys=True, default=str)
     return CertifySpec(cfg, dist, certify, modes, gains_file, n_plan, n_zero, text)
