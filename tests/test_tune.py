@@ -190,6 +190,7 @@ def test_non_finite_step_is_rejected(spec, monkeypatch, tmp_path):
     monkeypatch.setattr(tune.training, "compiled_update", poisoned)  # where train looks it up
     raw = _raw()
     raw["train"]["steps"] = 3
+    raw["train"]["resample"] = True  # a fresh batch each step: the loop goes on after a rejection
     ck = tune.train(tune.load_spec(raw), tmp_path, progress=False)
     acc = [h["accepted"] for h in ck["history"]]
     assert acc == [True, False, True]
@@ -198,6 +199,12 @@ def test_non_finite_step_is_rejected(spec, monkeypatch, tmp_path):
     for key in ck["history"][1]:
         if key.startswith("param_"):
             np.testing.assert_array_equal(ck["history"][1][key], ck["history"][2][key])
+    # on the fixed batch the same step would repeat for ever: the loop stops and says why
+    calls.clear()
+    raw["train"]["resample"] = False
+    ck = tune.train(tune.load_spec(raw), tmp_path / "fixed", progress=False)
+    assert [h["accepted"] for h in ck["history"]] == [True, False]
+    assert "would repeat" in ck["stopped"]
 
 
 @pytest.mark.slow

@@ -41,11 +41,16 @@ def main(out: pathlib.Path, dest: pathlib.Path) -> None:
         ax.legend(fontsize=7)
         figures.save(fig, dest / "loss", "png")
     lines += ["![loss curves](loss.png)", ""]
-    for run in ("cvar_constrained", "cvar"):
+    for run in ("mean", "cvar_constrained", "cvar"):
         tr = json.loads((out / run / "evaluation.json").read_text())["training"]
+        rej = tr["rejected_steps"]
+        lines.append(f"- {run} run: {tr['objective']} objective, gains of step {tr['best_step']} of "
+                     f"{tr['steps']}" + (f"; steps {rej[0]}–{rej[-1]} rejected (non-finite "
+                                         f"gradient)" if rej else "") + ".")
         for c in tr.get("constraints", []):
             lines.append(f"- {run} run, constraint `{c['constraint']}`: {c['initial']:.4g} → "
-                         f"{c['final']:.4g} {c['units']} (worst training instance, step "
+                         f"{c['final']:.4g}{'' if c['units'] == '1' else ' ' + c['units']} "
+                         f"(worst training instance, step "
                          f"{c['step']}), {'holds' if c['holds'] else 'violated'} at the "
                          f"returned gains.")
     lines.append("")

@@ -84,8 +84,9 @@ def constraint_lines(report: list[dict]) -> list[str]:
     lines = []
     for r in report:
         state = "holds" if r["holds"] else "VIOLATED"
-        lines.append(f"constraint {r['constraint']}: {r['initial']:.4g} → {r['final']:.4g} "
-                     f"{r['units']} at step {r['step']} (worst training instance): {state}"
+        unit = "" if r["units"] == "1" else f" {r['units']}"
+        lines.append(f"constraint {r['constraint']}: {r['initial']:.4g} → {r['final']:.4g}"
+                     f"{unit} at step {r['step']} (worst training instance): {state}"
                      + ("" if r["has_gradient"] else " (no gradient: a count, only its "
                         "multiplier acts)"))
     return lines

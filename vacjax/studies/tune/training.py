@@ -180,6 +180,13 @@ def train(spec: TuneSpec, out: str | os.PathLike, *, stop_after: int | None = No
             else:
                 bar.write(f"step {k}: rejected (loss {loss}, grad norm {gnorm} not finite); "
                           f"parameters and optimiser state unchanged")
+                if inst is not None:
+                    # a fixed batch at unchanged parameters, optimiser state and multipliers:
+                    # every later step would compute the same non-finite step again
+                    new["stopped"] = (f"stopped at step {k}: a non-finite step on the fixed "
+                                      f"batch (train.resample = false) would repeat at every "
+                                      f"later step")
+                    bar.write(new["stopped"])
             if patience and new.get("since_best", ck["since_best"]) >= patience:
                 new["stopped"] = (f"early stop at step {k}: no relative improvement > "
                                   f"{min_delta:g} for {patience} steps")
