@@ -83,6 +83,7 @@ class Setup:
     target_tol: float = 0.01  # m, tolerance of time_to_target (metrics.target_tol)
 
     bound_coupling: str = "axis"  # axis | rows (controller.bound_coupling)
+    antiwindup: str = "none"  # none | conditional | back-calculation (controller.antiwindup)
     fidelity: Fidelity = Fidelity()
 
 
@@ -132,6 +133,7 @@ class Params:
     st_k2: jax.Array  # k₂ = st_k2 L (scalar)
     delta_H_rows: Any = None  # (n, n) bound on |ΔH_w,ij| of the rows bound (None: axis bound)
     friction_bound: Any = None  # (nv,) N·m joint friction the controller is told (None: unknown)
+    antiwindup_time: Any = None  # s, T_t of back-calculation anti-windup (scalar; None: unused)
     # codes of the law options (vacjax.control.options.NAMES: mode, surface, gain, bound,
     # switching, afc, filter), read only where the Setup traces an option; None: all static
     law_options: Any = None

@@ -104,6 +104,34 @@ def reachability_gain(
     return delta_H * bound + delta_S + delta_G + delta + eta
 
 
+def surface_integral(
+    antiwindup: str, *, xdot_s: jax.Array, xdd_s: jax.Array, sigma: jax.Array, phi: jax.Array,
+    dt: float, T_t: jax.Array | None = None,
+) -> jax.Array:
+    """ẋ_s after the step (n,): the proposed surface's integral ẋ_s = ∫ẍ_s dt (eq. 26), with
+    anti-windup while σ = ẋ − ẋ_s is outside its layer (|σ_i| > φ_i, the switching term
+    saturated) — at a wall ẋ stays 0 while ẍ_s ≈ f_h/M_d, so the plain integral grows without
+    bound (Åström & Hägglund, *Advanced PID Control*, 2006, §3.5; Åström & Murray, *Feedback
+    Systems*, §10.4):
+
+    * ``none``: ẋ_s + Δt ẍ_s;
+    * ``conditional`` (conditional integration): hold ẋ_s,i where σ_i is outside the layer and
+      the increment would push it further out (σ_i ẍ_s,i < 0);
+    * ``back-calculation``: ẋ_s + Δt (ẍ_s + e/T_t), e = σ − φ sat(σ/φ) the excess beyond the
+      layer, so ẋ_s tracks the layer's edge with time constant T_t (at a wall |σ_i| settles at
+      φ_i + T_t |ẍ_s,i|)."""
+    if antiwindup == "none":
+        return xdot_s + dt * xdd_s
+    if antiwindup == "conditional":
+        winding = (jnp.abs(sigma) > phi) & (sigma * xdd_s < 0)
+        return jnp.where(winding, xdot_s, xdot_s + dt * xdd_s)
+    if antiwindup == "back-calculation":
+        excess = sigma - phi * saturation(sigma / phi)
+        return xdot_s + dt * (xdd_s + excess / T_t)
+    raise ValueError(f"controller.antiwindup = {antiwindup!r}: expected "
+                     f"none|conditional|back-calculation")
+
+
 def saturation(z: jax.Array) -> jax.Array:
     """sat(z) of eq. 47."""
     return jnp.clip(z, -1.0, 1.0)

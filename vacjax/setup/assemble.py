@@ -95,6 +95,7 @@ def setup_from_config(cfg: Config, *, record_every: int | None = None) -> Setup:
         osc_window=cfg["metrics.osc_window"],
         target_tol=cfg["metrics.target_tol"],
         bound_coupling=cfg["controller.bound_coupling"],
+        antiwindup=cfg["controller.antiwindup"],
         fidelity=fidelity_from_config(cfg),
     )
 
@@ -197,6 +198,8 @@ def params_from_config(cfg: Config, *, host: bool = False) -> Params:
         st_k2=f("controller.st_k2"),
         delta_H_rows=_delta_H_rows(cfg),
         friction_bound=_friction_bound(cfg),
+        antiwindup_time=(f("controller.antiwindup_time")
+                         if cfg["controller.antiwindup"] == "back-calculation" else None),
         law_options=options.codes({n: cfg[k] for n, k in options.CONFIG_KEYS.items()}, _dtype()),
     )
     return params if host else jax.device_put(params)

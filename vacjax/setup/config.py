@@ -37,6 +37,7 @@ INNER_LOOPS = ("computed-torque", "ideal")
 ADMITTANCE_LAWS = ("variable", "fixed")
 ACCELEROMETERS = ("delayed", "exact")
 BOUND_COUPLINGS = ("axis", "rows")
+ANTIWINDUPS = ("none", "conditional", "back-calculation")
 
 
 
@@ -256,6 +257,17 @@ SCHEMA: dict[str, Key] = {
         "str", "axis", "eq. 31 per axis (δ_H,i|ẍ_s,i|) or per row with every cross term "
         "(Σ_j δ_H,ij|ẍ_s,j|)", choices=BOUND_COUPLINGS,
     ),
+    "controller.antiwindup": Key(
+        "str", "none", "anti-windup of the proposed surface's integral state ẋ_s = ∫ẍ_s dt "
+        "(eq. 26) while σ is outside its layer (e.g. pressing on a wall): conditional "
+        "integration holds ẋ_s,i while integrating would push σ_i further out; "
+        "back-calculation makes ẋ_s,i also track the layer's edge with controller."
+        "antiwindup_time (Åström & Hägglund, Advanced PID Control, 2006, §3.5)",
+        choices=ANTIWINDUPS,
+    ),
+    "controller.antiwindup_time": Key(
+        "float", 0.01, "tracking time constant T_t of back-calculation anti-windup, s", gt=0.0
+    ),
     "controller.friction_bound": Key(
         "floats", (), "joint friction the controller is told, per joint, N·m: a bound on |τ_f,j|, "
         "mapped to each task row (Σ_j |J#ᵀ_ij| F_j) and added to the reachability gain K⁰ "
@@ -326,7 +338,7 @@ UNITS: dict[str, str] = {
     "sensor.ft_delay": "s", "actuator.delay": "s", "actuator.bandwidth_hz": "Hz",
     "plant.friction_viscous": "N·m·s/rad", "plant.friction_coulomb": "N·m",
     "plant.friction_velocity": "rad/s", "controller.delta_H_rows": "kg",
-    "controller.friction_bound": "N·m",
+    "controller.friction_bound": "N·m", "controller.antiwindup_time": "s",
 }
 SCHEMA = {k: dataclasses.replace(f, units=UNITS.get(k, "")) for k, f in SCHEMA.items()}
 
@@ -565,6 +577,19 @@ def _check_cross(v: dict[str, Any], spec: ModelSpec, facts: "_models.ModelFacts"
         )
     _check_law(v)
     _check_fidelity(v, spec, len(spec.q0))
+    if v["controller.antiwindup"] != "none" and v["controller.surface"] != "proposed":
+        raise ConfigError(
+            f"controller.antiwindup = {v['controller.antiwindup']!r} with controller.surface = "
+            f"{v['controller.surface']!r}: expected controller.surface 'proposed' (the surface "
+            f"with an integral state) or controller.antiwindup 'none'"
+        )
+    if (v["controller.antiwindup"] == "back-calculation"
+            and v["controller.antiwindup_time"] < v["sim.dt"]):
+        raise ConfigError(
+            f"controller.antiwindup_time = {v['controller.antiwindup_time']!r}: expected at "
+            f"least sim.dt = {v['sim.dt']!r} s (the discrete tracking is stable for T_t ≥ Δt/2; "
+            f"shorter is not a time constant the step can resolve)"
+        )
     if (v["force.profile"] == "human" or v["env.wall"]) and v["sensor.accel"] == "exact":
         # the exact reading closes eq. 52's loop through the arm's own compliance; with the
         # hand's mass or a contact in the solve that closed form does not hold

@@ -322,7 +322,8 @@ class StepTerms(NamedTuple):
     diverged_prev: jax.Array
     x_target: Any = None  # (n,) the human's target (human profile only)
     contact: Any = None  # environment.Contact of the step
-    friction: Any = None  # (n,) the true joint friction's task-space force (plant friction only)
+    friction: Any = None  # (n,) the true joint friction's task-space force (plant friction and a
+    # told bound only)
     friction_bound: Any = None  # (n,) δ_F, the told friction bound per row (None: unknown)
 
 
@@ -367,7 +368,7 @@ def update(acc: Accumulator, rec, terms: StepTerms, setup, plant, params) -> Acc
         # the friction of the rows the controller was told of (a bound of 0: unknown, left out)
         mismatch = mismatch + jnp.where(terms.friction_bound > 0, terms.friction, 0.0)
     K_req = jnp.abs(mismatch) + params.eta
-    covered_rows = _friction_covered(terms)
+    covered_rows = _friction_covered(terms, setup.fidelity.friction)
     covered = R.all_of(R.entries(covered_rows))
     ratio_rows = rec.K / jnp.maximum(K_req, 1e-9)
     ratio = R.minimum(R.entries(ratio_rows))
@@ -449,13 +450,13 @@ def update(acc: Accumulator, rec, terms: StepTerms, setup, plant, params) -> Acc
     )
 
 
-def _friction_covered(terms: StepTerms) -> jax.Array:
+def _friction_covered(terms: StepTerms, plant_friction: bool) -> jax.Array:
     """(n,) bool: the told bound covers the true friction's task-space force on each row (every
-    row without plant friction; no row with friction the controller was not told of)."""
-    if terms.friction is None:
+    row without plant friction, static; no row with friction the controller was not told of)."""
+    if not plant_friction:
         return jnp.ones(terms.xdd_r.shape, bool)
-    if terms.friction_bound is None:
-        return terms.friction == 0.0
+    if terms.friction is None:
+        return jnp.zeros(terms.xdd_r.shape, bool)
     return jnp.abs(terms.friction) <= terms.friction_bound
 
 

@@ -208,7 +208,9 @@ def integrate(m: Model, d: Data) -> Data:
     qpos_n, qvel_n = plant_lib.euler(state.qpos, state.qvel, qacc, dt)
     xdot_c_n = state.xdot_c + dt * d.adm.xdd_c
     x_c_n = state.x_c + dt * xdot_c_n
-    xdot_s_n = state.xdot_s + dt * d.sl.xdd_s
+    xdot_s_n = sliding.surface_integral(
+        setup.antiwindup, xdot_s=state.xdot_s, xdd_s=d.sl.xdd_s, sigma=d.sl.surface.sigma,
+        phi=d.sl.phi, dt=dt, T_t=m.params.antiwindup_time)
     new = state._replace(
         qpos=qpos_n, qvel=qvel_n, qacc=qacc, x_c=x_c_n, xdot_c=xdot_c_n, K_d=d.adm.K_d,
         xdot_s=xdot_s_n, phi=d.sl.phi_next, filt_meas=d.fb.filt_meas, filt_s=d.fb.filt_s,
@@ -252,7 +254,9 @@ def step_terms(m: Model, d: Data) -> StepTerms:
     """What the metrics read beside the record (:class:`vacjax.sim.metrics.StepTerms`)."""
     setup, state = m.setup, d.state
     f_friction = None
-    if setup.fidelity.friction:  # the true friction's task-space force (explicit, at q̇)
+    # the true friction's task-space force (explicit, at q̇), where the controller is told a
+    # bound for it to be compared with (metrics.friction_covered)
+    if setup.fidelity.friction and d.friction_bound is not None:
         draw = m.inst.fidelity
         tau_f = friction.friction_torque(state.qvel, draw.friction_viscous,
                                          draw.friction_coulomb, draw.friction_velocity)
