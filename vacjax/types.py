@@ -106,7 +106,7 @@ class Params:
     eps: jax.Array  # ε of the passivity limit (scalar)
     K: jax.Array  # constant sliding gain
     phi: jax.Array  # constant boundary layer
-    lam: jax.Array  # variable-layer bandwidth
+    lam: jax.Array  # variable-layer slope λ = K/φ, N·s/m (its number is also the bandwidth, 1/s)
     Lambda: jax.Array  # conventional-surface slope
     Q: jax.Array  # acceleration-error gain
     filter_fc: jax.Array  # low-pass cut-off, Hz (scalar)

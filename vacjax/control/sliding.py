@@ -155,7 +155,9 @@ def boundary_layer_init(K0: jax.Array, lam: jax.Array) -> jax.Array:
 def boundary_layer_step(phi: jax.Array, K0: jax.Array, lam: jax.Array, dt: float) -> jax.Array:
     """One step of φ̇ + λφ = K⁰ (eq. 48), discretised exactly for K⁰ held over the step
     (zero-order hold): φ⁺ = e^{−λΔt} φ + (1 − e^{−λΔt}) K⁰/λ. Stable for any λΔt, and K = λφ
-    (eq. 50) is the first-order low-pass of K⁰ at λ (eq. 51)."""
+    (eq. 50) is the first-order low-pass of K⁰ at λ (eq. 51). λ's unit is that of K/φ (N·s/m,
+    N·m·s/rad); eq. 48 as printed equates φ̇ with a force, so its number is also the bandwidth
+    in 1/s (per unit mass)."""
     a = jnp.exp(-lam * dt)
     return a * phi + (1.0 - a) * K0 / lam
 

@@ -36,8 +36,8 @@ def gains(L: jax.Array, k1_factor: jax.Array, k2_factor: jax.Array) -> tuple[jax
 
 def adaptive_bound(L0: jax.Array, K0: jax.Array, lam: jax.Array, H_w_hat: jax.Array) -> jax.Array:
     """L(t) = L₀ + λ K⁰(t) / ĥ_ii: the reachability gain K⁰ of eq. 31 (N) bounds the perturbing
-    force, ĥ_ii (diagonal of Ĥ_w) turns it into an acceleration and λ (1/s, the variable layer's
-    bandwidth) is the rate it is allowed to change at. A heuristic of the reachability kind — no
+    force, ĥ_ii (diagonal of Ĥ_w) turns it into an acceleration and λ (its number as the
+    variable layer's bandwidth, 1/s: ``controller.lam``) is the rate it is allowed to change at. A heuristic of the reachability kind — no
     proof under the time-varying admittance is claimed (the paper sets super-twisting aside for
     the want of one)."""
     return L0 + lam * K0 / jnp.diagonal(H_w_hat)

@@ -120,8 +120,15 @@ SCHEMA: dict[str, Key] = {
     "controller.K_rot": Key("float", 0.2, "rotational constant gain, N·m", min=0.0),
     "controller.phi": Key("axis", 0.1, "boundary layer φ (saturation), m/s", gt=0.0),
     "controller.phi_rot": Key("float", 0.2, "rotational boundary layer, rad/s", gt=0.0),
-    "controller.lam": Key("axis", 250.0, "variable-layer bandwidth λ (eq. 48), 1/s", gt=0.0),
-    "controller.lam_rot": Key("float", 1.0, "rotational λ (K/φ slope), N·m·s/rad", gt=0.0),
+    "controller.lam": Key(
+        "axis", 250.0, "variable-layer slope λ = K/φ (eq. 50; the layer settles at φ = K⁰/λ), "
+        "N·s/m; eq. 48 (φ̇ + λφ = K⁰, as printed) uses the same number as the layer's "
+        "bandwidth in 1/s", gt=0.0,
+    ),
+    "controller.lam_rot": Key(
+        "float", 1.0, "rotational λ = K/φ, N·m·s/rad (the same number is its bandwidth in 1/s)",
+        gt=0.0,
+    ),
     "controller.Lambda": Key("axis", 10.0, "conventional surface slope Λ (eq. 9), 1/s", min=0.0),
     "controller.Lambda_rot": Key("float", 10.0, "rotational Λ, 1/s", min=0.0),
     "controller.afc": Key("bool", False, "acceleration feedback (eq. 52)"),
@@ -318,7 +325,7 @@ UNITS: dict[str, str] = {
     "reference.amplitude": "m", "reference.amplitude_rot": "rad", "reference.freq": "Hz",
     "reference.freq_rot": "Hz", "reference.phase": "rad", "reference.phase_rot": "rad",
     "controller.K": "N", "controller.K_rot": "N·m", "controller.phi": "m/s",
-    "controller.phi_rot": "rad/s", "controller.lam": "1/s", "controller.lam_rot": "N·m·s/rad",
+    "controller.phi_rot": "rad/s", "controller.lam": "N·s/m", "controller.lam_rot": "N·m·s/rad",
     "controller.Lambda": "1/s", "controller.Lambda_rot": "1/s", "controller.Q": "1",
     "controller.Q_rot": "1", "controller.filter_fc": "Hz", "controller.psmf_R": "m/s⁴",
     "controller.delta_H": "kg", "controller.delta_H_rot": "kg·m²", "controller.delta_S": "N",

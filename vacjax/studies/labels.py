@@ -163,7 +163,7 @@ _CONFIG: dict[str, Label] = {
     "admittance.xdot_min": Label("low-speed threshold ẋ_min", "m/s", **_MMS),
     "controller.K": Label("sliding gain K", "N"),
     "controller.phi": Label("boundary layer φ", "m/s", **_MMS),
-    "controller.lam": Label("layer bandwidth λ", "1/s"),
+    "controller.lam": Label("layer slope λ = K/φ", "N·s/m"),
     "controller.Lambda": Label("surface slope Λ", "1/s"),
     "controller.Q": Label("acceleration-feedback gain Q", "1"),
     "controller.filter_fc": Label("filter cut-off", "Hz"),
