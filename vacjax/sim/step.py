@@ -306,7 +306,8 @@ def _close_accel_loop(m: Model, d: Data, before: Any) -> Data:
     models, draw = setup.fidelity, m.inst.fidelity
     afc, kind = options.static(setup, "afc"), options.static(setup, "filter")
     kin, u = d.kin, d.u
-    a_acc = sensing.lag_pole(draw.accel_bandwidth, dt) if models.accel_lag else jnp.zeros((), u.dtype)
+    a_acc = (sensing.lag_pole(draw.accel_bandwidth, dt) if models.accel_lag
+             else jnp.zeros((), u.dtype))
     alpha = 1.0 - a_acc
     beta = d.meas.xdd_meas
     delta = None
