@@ -399,6 +399,16 @@ def test_told_friction_bound_lets_the_experiment_like_yaw_row_into_its_layer():
     assert m["gain_conservatism_rows"][1, yaw] > 1.0
 
 
+def test_friction_bound_bad_input_exits_2_through_the_cli(tmp_path, capsys):
+    from vacjax import cli
+
+    out = tmp_path / "run"
+    assert cli.main(["simulate", "--scenario", "paper-fig12", "--set",
+                     "controller.friction_bound=[0.5, 0.5]", "--out", str(out)]) == 2
+    assert "controller.friction_bound = [0.5, 0.5]: expected 3 values" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_friction_bound_key_is_per_joint():
     with pytest.raises(config.ConfigError, match="controller.friction_bound.*expected 3 values"):
         config.load("paper-fig12", overrides={"controller.friction_bound": [0.5, 0.5]})
