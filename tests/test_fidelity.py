@@ -353,6 +353,16 @@ def test_exact_loop_with_actuator_dynamics_matches_closed_form(exact_lagged_run,
 # ---------------------------------------------------------------- afc_q_margin on failure ---
 
 
+def test_finalize_keeps_afc_q_margin_of_a_diverged_instance():
+    acc = met.init(3, 2, jnp.float32, n_joints=3)._replace(q_margin=jnp.float32(0.4))
+    out = met.finalize(acc, jnp.asarray(True), 1e-3)
+    assert float(out["afc_q_margin"]) == pytest.approx(0.4) and np.isnan(float(out["vel_rmse"]))
+    # not applicable (no delayed AFC: the margin was never sampled): NaN, diverged or not
+    assert np.isnan(float(met.finalize(met.init(3, 2, jnp.float32, n_joints=3), jnp.asarray(True),
+                                       1e-3)["afc_q_margin"]))
+
+
+@pytest.mark.slow
 def test_afc_q_margin_is_kept_on_the_run_that_diverged():
     """Unfiltered delayed AFC at Q = 10 (far above Q_crit ≈ 2) without torque limits runs away
     within 0.3 s: the run is flagged, its other metrics are NaN, and afc_q_margin keeps the
@@ -366,8 +376,6 @@ def test_afc_q_margin_is_kept_on_the_run_that_diverged():
     m = {k: float(np.asarray(v)) for k, v in m.items() if k in met.METRIC_NAMES}
     assert m["diverged"] == 1.0 and np.isnan(m["vel_rmse"])
     assert np.isfinite(m["afc_q_margin"]) and 0.0 < m["afc_q_margin"] < 1.0, m["afc_q_margin"]
-    acc = met.init(3, 2, jnp.float32, n_joints=3)._replace(q_margin=jnp.float32(0.4))
-    assert float(met.finalize(acc, jnp.asarray(True), 1e-3)["afc_q_margin"]) == pytest.approx(0.4)
 
 
 # ---------------------------------------------------------------- friction in the gain ------
