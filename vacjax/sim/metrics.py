@@ -280,14 +280,17 @@ class Accumulator(NamedTuple):
     V_rows_prev: Any = None
     outside_rows_prev: Any = None
     q_margin: Any = None
-    covered: Any = None  # steps on which the told friction bound covered the true friction
+    # steps on which the told friction bound covered the true friction (plant friction only:
+    # None without it, where every step is covered)
+    covered: Any = None
     covered_rows: Any = None  # (n,) the same per task row
 
 
 def init(n: int, n_translational: int, dtype, n_joints: int = 0,
-         coupled: bool = False) -> Accumulator:
+         coupled: bool = False, friction: bool = False) -> Accumulator:
     """An empty accumulator; ``coupled`` (static) adds the coupled-system metrics of
-    :mod:`vacjax.sim.interaction` (runs with the human profile or a surface; NaN otherwise)."""
+    :mod:`vacjax.sim.interaction` (runs with the human profile or a surface; NaN otherwise),
+    ``friction`` (static: the plant has joint friction) the friction coverage's counts."""
     z = jnp.zeros((), dtype)
     zt = jnp.zeros((n_translational,), dtype)
     zn = jnp.zeros((n,), dtype)
@@ -303,7 +306,7 @@ def init(n: int, n_translational: int, dtype, n_joints: int = 0,
         in_layer_rows=zn, outside_rows=zn, violations_rows=zn, sum_conserv_rows=zn,
         V_rows_prev=zn, outside_rows_prev=jnp.zeros((n,), bool),
         q_margin=jnp.full((), jnp.inf, dtype),
-        covered=z, covered_rows=zn,
+        covered=z if friction else None, covered_rows=zn if friction else None,
     )
 
 
@@ -368,8 +371,7 @@ def update(acc: Accumulator, rec, terms: StepTerms, setup, plant, params) -> Acc
         # the friction of the rows the controller was told of (a bound of 0: unknown, left out)
         mismatch = mismatch + jnp.where(terms.friction_bound > 0, terms.friction, 0.0)
     K_req = jnp.abs(mismatch) + params.eta
-    covered_rows = _friction_covered(terms, setup.fidelity.friction)
-    covered = R.all_of(R.entries(covered_rows))
+    covered_rows = _friction_covered(terms) if acc.covered is not None else None
     ratio_rows = rec.K / jnp.maximum(K_req, 1e-9)
     ratio = R.minimum(R.entries(ratio_rows))
     in_rows = jnp.abs(sigma) <= rec.phi
@@ -445,16 +447,15 @@ def update(acc: Accumulator, rec, terms: StepTerms, setup, plant, params) -> Acc
         V_rows_prev=V_rows,
         outside_rows_prev=~in_rows,
         q_margin=q_margin,
-        covered=acc.covered + w * covered,
-        covered_rows=acc.covered_rows + w * covered_rows,
+        covered=None if acc.covered is None else (
+            acc.covered + w * R.all_of(R.entries(covered_rows))),
+        covered_rows=None if acc.covered is None else acc.covered_rows + w * covered_rows,
     )
 
 
-def _friction_covered(terms: StepTerms, plant_friction: bool) -> jax.Array:
-    """(n,) bool: the told bound covers the true friction's task-space force on each row (every
-    row without plant friction, static; no row with friction the controller was not told of)."""
-    if not plant_friction:
-        return jnp.ones(terms.xdd_r.shape, bool)
+def _friction_covered(terms: StepTerms) -> jax.Array:
+    """(n,) bool, with plant friction: the told bound covers the true friction's task-space force
+    on each row (no row with friction the controller was not told of)."""
     if terms.friction is None:
         return jnp.zeros(terms.xdd_r.shape, bool)
     return jnp.abs(terms.friction) <= terms.friction_bound
@@ -510,6 +511,17 @@ def per_row(a: jax.Array, n: jax.Array) -> jax.Array:
     return jnp.stack([a[..., i] / n for i in range(a.shape[-1])], axis=-1)
 
 
+def _coverage(acc: Accumulator, n: jax.Array) -> dict[str, jax.Array]:
+    """friction_covered(_rows) = covered steps / n; 1 without plant friction, with no division
+    (the last bits of chatter_hf follow XLA's fusion of the other divisions by n, see below,
+    and a program without friction must keep them)."""
+    if acc.covered is None:
+        return {"friction_covered": jnp.ones_like(acc.count),
+                "friction_covered_rows": jnp.ones_like(acc.in_layer_rows)}
+    return {"friction_covered": acc.covered / n,
+            "friction_covered_rows": per_row(acc.covered_rows, n)}
+
+
 def finalize(acc: Accumulator, diverged: jax.Array, dt: float) -> dict[str, jax.Array]:
     """Named metrics from an accumulator (works on batched accumulators too); NaN for every
     metric of a diverged instance except those in :data:`FAILURE_FIELDS` (module docstring)."""
@@ -551,8 +563,7 @@ def finalize(acc: Accumulator, diverged: jax.Array, dt: float) -> dict[str, jax.
             acc.outside_rows > 0, acc.violations_rows / jnp.maximum(acc.outside_rows, 1.0), 0.0
         ),
         "gain_conservatism_rows": per_row(acc.sum_conserv_rows, n),
-        "friction_covered": acc.covered / n,
-        "friction_covered_rows": per_row(acc.covered_rows, n),
+        **_coverage(acc, n),
     }
     # What an instance accumulated before it diverged describes a run that did not finish:
     # reporting it (an early divergence scores vel_rmse ≈ 0) would count a failure as good.

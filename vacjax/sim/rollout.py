@@ -73,8 +73,9 @@ def init_metrics(plant: plant_lib.Plant, setup: Setup | None = None) -> met.Accu
     """An empty metrics accumulator for one instance of ``plant`` (with the coupled-system
     metrics when ``setup`` has the human or a surface)."""
     coupled = setup is not None and (setup.human or setup.wall)
+    friction = setup is not None and setup.fidelity.friction
     return met.init(plant.n, int(sum(plant.spec.translational)), plant.dtype, n_joints=plant.nv,
-                    coupled=coupled)
+                    coupled=coupled, friction=friction)
 
 
 def with_instance_axis(carry: Any, inst: Instance) -> Any:
