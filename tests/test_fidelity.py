@@ -353,6 +353,16 @@ def test_exact_loop_with_actuator_dynamics_matches_closed_form(exact_lagged_run,
 # ---------------------------------------------------------------- afc_q_margin on failure ---
 
 
+def test_finalize_keeps_afc_q_margin_of_a_diverged_instance():
+    acc = met.init(3, 2, jnp.float32, n_joints=3)._replace(q_margin=jnp.float32(0.4))
+    out = met.finalize(acc, jnp.asarray(True), 1e-3)
+    assert float(out["afc_q_margin"]) == pytest.approx(0.4) and np.isnan(float(out["vel_rmse"]))
+    # not applicable (no delayed AFC: the margin was never sampled): NaN, diverged or not
+    assert np.isnan(float(met.finalize(met.init(3, 2, jnp.float32, n_joints=3), jnp.asarray(True),
+                                       1e-3)["afc_q_margin"]))
+
+
+@pytest.mark.slow
 def test_afc_q_margin_is_kept_on_the_run_that_diverged():
     """Unfiltered delayed AFC at Q = 10 (far above Q_crit ≈ 2) without torque limits runs away
     within 0.3 s: the run is flagged, its other metrics are NaN, and afc_q_margin keeps the
@@ -366,8 +376,6 @@ def test_afc_q_margin_is_kept_on_the_run_that_diverged():
     m = {k: float(np.asarray(v)) for k, v in m.items() if k in met.METRIC_NAMES}
     assert m["diverged"] == 1.0 and np.isnan(m["vel_rmse"])
     assert np.isfinite(m["afc_q_margin"]) and 0.0 < m["afc_q_margin"] < 1.0, m["afc_q_margin"]
-    acc = met.init(3, 2, jnp.float32, n_joints=3)._replace(q_margin=jnp.float32(0.4))
-    assert float(met.finalize(acc, jnp.asarray(True), 1e-3)["afc_q_margin"]) == pytest.approx(0.4)
 
 
 # ---------------------------------------------------------------- friction in the gain ------
@@ -397,6 +405,16 @@ def test_told_friction_bound_lets_the_experiment_like_yaw_row_into_its_layer():
     assert m["friction_covered"].tolist() == [0.0, 1.0]
     # told, the required gain includes the true friction, and the gain covers it
     assert m["gain_conservatism_rows"][1, yaw] > 1.0
+
+
+def test_friction_bound_bad_input_exits_2_through_the_cli(tmp_path, capsys):
+    from vacjax import cli
+
+    out = tmp_path / "run"
+    assert cli.main(["simulate", "--scenario", "paper-fig12", "--set",
+                     "controller.friction_bound=[0.5, 0.5]", "--out", str(out)]) == 2
+    assert "controller.friction_bound = [0.5, 0.5]: expected 3 values" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_friction_bound_key_is_per_joint():

@@ -78,6 +78,12 @@ class BoundCoupling(enum.StrEnum):
     ROWS = "rows"
 
 
+class AntiWindup(enum.StrEnum):
+    NONE = "none"
+    CONDITIONAL = "conditional"  # conditional integration
+    BACK_CALCULATION = "back-calculation"  # Åström & Hägglund 2006, §3.5
+
+
 def values(choice: type[enum.StrEnum]) -> tuple[str, ...]:
     """The plain strings of a choice, in declaration order (a schema's ``choices``)."""
     return tuple(member.value for member in choice)

@@ -38,6 +38,7 @@ INNER_LOOPS = choices.values(choices.InnerLoop)
 ADMITTANCE_LAWS = choices.values(choices.AdmittanceLaw)
 ACCELEROMETERS = choices.values(choices.Accelerometer)
 BOUND_COUPLINGS = choices.values(choices.BoundCoupling)
+ANTIWINDUPS = choices.values(choices.AntiWindup)
 
 
 
@@ -220,14 +221,15 @@ SCHEMA: dict[str, Key] = {
         units="rad/s",
     ),
     "controller.lam": Key(
-        "axis", 250.0, "variable-layer bandwidth λ (eq. 48), 1/s", gt=0.0,
-        units="1/s",
-        label="layer bandwidth λ",
+        "axis", 250.0, "variable-layer slope λ = K/φ (eq. 50; the layer settles at φ = K⁰/λ), "
+        "N·s/m; eq. 48 (φ̇ + λφ = K⁰, as printed) uses the same number as the layer's "
+        "bandwidth in 1/s", gt=0.0,
+        units="N·s/m", label="layer slope λ = K/φ",
         train=Train("lam", 10.0, 2500.0, "switching=variable"),
     ),
     "controller.lam_rot": Key(
-        "float", 1.0, "rotational λ (K/φ slope), N·m·s/rad", gt=0.0,
-        units="N·m·s/rad",
+        "float", 1.0, "rotational λ = K/φ, N·m·s/rad (the same number is its bandwidth in 1/s)",
+        gt=0.0, units="N·m·s/rad",
     ),
     "controller.Lambda": Key(
         "axis", 10.0, "conventional surface slope Λ (eq. 9), 1/s", min=0.0,
@@ -454,6 +456,18 @@ SCHEMA: dict[str, Key] = {
     "controller.bound_coupling": Key(
         "str", "axis", "eq. 31 per axis (δ_H,i|ẍ_s,i|) or per row with every cross term "
         "(Σ_j δ_H,ij|ẍ_s,j|)", choices=BOUND_COUPLINGS,
+    ),
+    "controller.antiwindup": Key(
+        "str", "none", "anti-windup of the proposed surface's integral state ẋ_s = ∫ẍ_s dt "
+        "(eq. 26) while σ is outside its layer (e.g. pressing on a wall): conditional "
+        "integration holds ẋ_s,i while integrating would push σ_i further out; "
+        "back-calculation makes ẋ_s,i also track the layer's edge with controller."
+        "antiwindup_time (Åström & Hägglund, Advanced PID Control, 2006, §3.5)",
+        choices=ANTIWINDUPS,
+    ),
+    "controller.antiwindup_time": Key(
+        "float", 0.01, "tracking time constant T_t of back-calculation anti-windup, s", gt=0.0,
+        units="s",
     ),
     "controller.friction_bound": Key(
         "floats", (), "joint friction the controller is told, per joint, N·m: a bound on |τ_f,j|, "
@@ -743,6 +757,19 @@ def _check_cross(v: dict[str, Any], spec: ModelSpec, facts: "_models.ModelFacts"
     _check_nyquist(v)
     _check_law(v)
     _check_fidelity(v, spec, len(spec.q0))
+    if v["controller.antiwindup"] != "none" and v["controller.surface"] != "proposed":
+        raise ConfigError(
+            f"controller.antiwindup = {v['controller.antiwindup']!r} with controller.surface = "
+            f"{v['controller.surface']!r}: expected controller.surface 'proposed' (the surface "
+            f"with an integral state) or controller.antiwindup 'none'"
+        )
+    if (v["controller.antiwindup"] == "back-calculation"
+            and v["controller.antiwindup_time"] < v["sim.dt"]):
+        raise ConfigError(
+            f"controller.antiwindup_time = {v['controller.antiwindup_time']!r}: expected at "
+            f"least sim.dt = {v['sim.dt']!r} s (the discrete tracking is stable for T_t ≥ Δt/2; "
+            f"shorter is not a time constant the step can resolve)"
+        )
     if (v["force.profile"] == "human" or v["env.wall"]) and v["sensor.accel"] == "exact":
         # the exact reading closes eq. 52's loop through the arm's own compliance; with the
         # hand's mass or a contact in the solve that closed form does not hold
