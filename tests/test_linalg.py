@@ -86,7 +86,8 @@ def test_afc_loop_correction_compiles_to_no_library_call():
     from vacjax.control import afc_loop
 
     f = jax.vmap(afc_loop.loop_correction)
-    args = (jnp.ones((8, 3, 3)), jnp.ones((8, 3)), jnp.ones((8, 3, 3)), jnp.ones(8), jnp.ones((8, 3)))
+    args = (jnp.ones((8, 3, 3)), jnp.ones((8, 3)), jnp.ones((8, 3, 3)), jnp.ones(8), jnp.ones(8),
+            jnp.ones((8, 3)))
     text = jax.jit(f).lower(*args).compile().as_text()
     assert "custom_call_target" not in text
     assert "custom_call_target" in jax.jit(jax.vmap(jnp.linalg.solve)).lower(

@@ -265,6 +265,11 @@ def test_resume_under_another_fingerprint_is_refused(small_spec, small_store, tm
     fp[key] = value
     attrs["fingerprint"] = json.dumps(fp)
     (store / ".zattrs").write_text(json.dumps(attrs))
+    # a store written elsewhere: its manifest records the attributes it was made with (without
+    # this the change would be damage, restored from the manifest)
+    from vacjax.studies.sweep import manifest
+
+    manifest.write(store, small_spec.metrics)
     with pytest.raises(sweep.SweepError, match=rf"another setup \({key} {re.escape(repr(value))}"):
         sweep.run_sweep(small_spec, store, progress=False)
     assert sweep.run_sweep(small_spec, store, progress=False, force_resume=True)["chunks_written"] == 0

@@ -27,7 +27,7 @@ from .run import (QUICK_DPI, QUICK_INSTANCES, batch_recordings, check_memory, lo
 # (tests/test_paper.py checks the list covers them) and the models it loads. Their digest is
 # recorded with the results, and a test compares a committed report's with today's.
 SOURCES = (
-    "__init__.py", "api.py", "cf.py", "compile_progress.py", "errors.py", "lazy.py",
+    "__init__.py", "api.py", "cf.py", "choices.py", "compile_progress.py", "errors.py",
     "outputs.py", "provenance.py", "types.py", "xla_flags.py",
     "control/*.py", "plant/*.py", "plant/**/*.py", "sim/*.py", "setup/*.py",
     "setup/scenarios/*.py", "studies/__init__.py", "studies/paper/*.py", "studies/stats.py",
