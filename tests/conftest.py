@@ -197,6 +197,22 @@ SLOW_STAGE = (
     "tests/test_rollout.py::test_sub_batches_share_the_unbatched_fields_and_keep_each_lanes_bits",
     "tests/test_spatial.py::test_null_space_torque_does_not_disturb_task",
     "tests/test_spatial.py::test_exact_model_imposes_equivalent_acceleration_against_gravity",
+    "tests/test_spatial.py::test_operational_dynamics_match_mujoco_c",
+    "tests/test_spatial.py::test_null_space_projector_is_dynamically_consistent",
+    "tests/test_spatial.py::test_null_space_torque_is_the_projector_applied",
+    "tests/test_options.py::test_traced_options_equal_each_rows_static_program",
+    "tests/test_bench.py::test_json_has_every_key",
+    "tests/test_bench.py::test_every_implementation_measured_and_ratios_consistent",
+    "tests/test_chain.py::test_chain_frames_equal_mjx_pipeline[gen3]",
+    "tests/test_chain.py::test_state_terms_same_on_either_pipeline[gen3_planar3]",
+    "tests/test_sweep.py::test_calls_spanning_cells_equal_one_chunk_per_call_bit_for_bit",
+    "tests/test_api.py::test_metric_gradients_match_finite_differences",
+    "tests/test_store.py::test_chunk_size_does_not_change_results",
+    "tests/test_sharding.py::test_two_processes_equal_one",
+    "tests/test_golden.py::test_scenario_matches_reference_bit_for_bit[paper-fig16]",
+    "tests/test_golden.py::test_scenario_matches_reference_bit_for_bit[human-stiffen]",
+    "tests/test_randomize.py::test_configs_differing_in_gains_share_one_draw_program_and_others",
+    "tests/test_paper.py::test_drawing_in_workers_returns_each_figure_in_order",
 )
 
 
