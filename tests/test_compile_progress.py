@@ -1,8 +1,11 @@
-"""compile_progress: the compile time the studies subtract from their wall time, and the
-collector settings of the processes that trace and draw."""
+"""compile_progress: the compile time the studies subtract from their wall time, the running timer
+of a slow compile, and the collector settings of the processes that trace and draw."""
 
 import gc
+import io
+import sys
 import threading
+import time
 
 import pytest
 
@@ -96,3 +99,148 @@ def test_cli_and_gallery_workers_collect_less(gc_state):
     if drawing._pool is None:
         pytest.skip("no worker processes here")
     assert drawing.wait() == [compile_progress.GC_THRESHOLD] * 2
+
+
+# --------------------------------------------------------------------------------------------
+# The running timer of a slow compile (a fake compile the test holds; a hand-moved clock)
+# --------------------------------------------------------------------------------------------
+
+
+class _Held:
+    """A lowered program whose compile() blocks until released, then returns or raises."""
+
+    def __init__(self, error=None):
+        self.entered = threading.Event()
+        self.release = threading.Event()
+        self.error = error
+
+    def compile(self):
+        self.entered.set()
+        assert self.release.wait(10)
+        if self.error is not None:
+            raise self.error
+        return "executable"
+
+
+class _Tty(io.StringIO):
+    def isatty(self):
+        return True
+
+
+@pytest.fixture
+def slow(monkeypatch):
+    """A fake clock and a timer thread that polls every 10 ms; yields (clock, start, finish):
+    ``start(lowered)`` runs compile_program on a thread, ``finish()`` joins it."""
+    clock = _Clock()
+    monkeypatch.setattr(compile_progress.time, "perf_counter", clock.perf_counter)
+    monkeypatch.setattr(compile_progress, "PROGRESS_TTY_EVERY", 0.01)
+    out = {}
+
+    def start(lowered, what="tune gradient, gen3, batch 2, 0.25 s horizon"):
+        def target():
+            try:
+                out["result"] = compile_progress.compile_program(lowered, what=what)
+            except RuntimeError as e:
+                out["error"] = e
+
+        t = threading.Thread(target=target)
+        t.start()
+        assert lowered.entered.wait(10)
+        return t
+
+    yield clock, start, out
+    assert compile_progress._ticker is None and not compile_progress._running
+
+
+def _wait_for(read, text, seen=""):
+    """stderr text so far once ``text`` is in it (the timer thread prints on its own)."""
+    deadline = time.monotonic() + 10
+    while text not in seen:
+        assert time.monotonic() < deadline, f"{text!r} never printed; got {seen!r}"
+        time.sleep(0.005)
+        seen += read()
+    return seen
+
+
+def test_a_slow_compile_in_a_log_prints_its_name_and_time_every_15_s(slow, capsys):
+    clock, start, out = slow
+    held = _Held()
+    t = start(held)
+    read = lambda: capsys.readouterr().err
+    clock.now += 19.0                     # under 20 s: nothing but the announcement
+    seen = _wait_for(read, "compiling tune gradient, gen3, batch 2, 0.25 s horizon …")
+    time.sleep(0.05)
+    seen += read()
+    assert "so far" not in seen
+    clock.now += 2.0
+    seen = _wait_for(read, "compiling tune gradient, gen3, batch 2, 0.25 s horizon: 21 s so far",
+                     seen)
+    clock.now += 16.0
+    seen = _wait_for(read, ": 37 s so far", seen)
+    clock.now += 90.0
+    seen = _wait_for(read, ": 2 min 07 s so far", seen)
+    held.release.set()
+    t.join(10)
+    seen += read()
+    assert out["result"] == "executable"
+    lines = seen.strip().splitlines()
+    assert lines[-2] == "compiled tune gradient, gen3, batch 2, 0.25 s horizon in 127.0 s"
+    assert lines[-1] == compile_progress.BANNER_NOTE  # XLA's 2-min banner came before it
+    assert sum("so far" in line for line in lines) == 3   # one line per 15 s, none after the end
+    time.sleep(0.05)
+    assert read() == ""
+
+
+def _split(text, first, last):
+    head, rest = text.split(first, 1)
+    middle, tail = rest.split(last, 1)
+    return head, middle, tail
+
+
+def test_a_slow_compile_on_a_terminal_redraws_one_line_and_erases_it(slow, monkeypatch):
+    clock, start, out = slow
+    tty = _Tty()
+    monkeypatch.setattr(sys, "stderr", tty)
+    held = _Held()
+    t = start(held, what="closed loop for 1 instance")
+    clock.now += 25.0
+    _wait_for(tty.getvalue, "compiling closed loop for 1 instance: 25 s")
+    clock.now += 5.0
+    _wait_for(tty.getvalue, "compiling closed loop for 1 instance: 30 s")
+    held.release.set()
+    t.join(10)
+    text = tty.getvalue()
+    before, timer, after = _split(text, "compiling closed loop for 1 instance …\n",
+                                  "compiled closed loop for 1 instance in 30.0 s\n")
+    assert "\r" in timer and "\n" not in timer  # one line redrawn in place, then erased
+    assert timer.endswith("\r") and timer.split("\r")[-2].strip() == ""  # blanked
+    assert before == after == ""
+    assert compile_progress.BANNER_NOTE not in text  # under XLA's 2 min: no banner to explain
+
+
+def test_a_failing_slow_compile_stops_its_timer_and_says_so(slow, capsys):
+    clock, start, out = slow
+    held = _Held(RuntimeError("RESOURCE_EXHAUSTED: out of memory"))
+    t = start(held, what="gradient step")
+    clock.now += 22.0
+    seen = _wait_for(lambda: capsys.readouterr().err, "compiling gradient step: 22 s so far")
+    held.release.set()
+    t.join(10)
+    assert "RESOURCE_EXHAUSTED" in str(out["error"])  # the compile's own error, unchanged
+    seen += capsys.readouterr().err
+    assert seen.strip().splitlines()[-1] == "compiling gradient step failed after 22.0 s"
+
+
+def test_quiet_and_fast_compiles_show_no_timer(slow, capsys):
+    clock, start, out = slow
+    held = _Held()
+    t = threading.Thread(target=lambda: out.setdefault("r", compile_progress.compile_program(
+        held, what="quiet one", quiet=True)))
+    t.start()
+    assert held.entered.wait(10)
+    clock.now += 60.0
+    time.sleep(0.05)
+    held.release.set()
+    t.join(10)
+    assert capsys.readouterr().err == ""
+    assert compile_progress._ticker is None

@@ -7,6 +7,13 @@ command compiles ahead of time through :func:`compile_program` (``jit(f).lower(*
 ``compiling closed loop for batch 4096 (…) …`` before and the seconds it took after; a compile
 served by the persistent cache shows up as a short time. :func:`collect_less` makes the waits
 shorter: the garbage collector's settings for the processes that trace programs and draw figures.
+
+A compile still running after :data:`PROGRESS_AFTER` seconds shows what it compiles and a running
+timer (a line redrawn in place on a terminal, a line every :data:`PROGRESS_LOG_EVERY` seconds in a
+log), from one thread for all compiles in flight. XLA's C++ logger prints its own "Very slow
+compile? If you want to file a bug…" banner for any compile past two minutes (its slow-operation
+alarm, a ``LOG(ERROR)``: only ``TF_CPP_MIN_LOG_LEVEL=3`` would hide it, and every other error with
+it), so the banner is explained in one line after such a compile instead of being silenced.
 """
 
 from __future__ import annotations
@@ -87,6 +94,97 @@ def _compiling() -> Iterator[None]:
                 _compile_s += time.perf_counter() - _since
 
 
+# A compile past this many seconds shows its name and a running timer; on a terminal the timer is
+# redrawn every PROGRESS_TTY_EVERY s, in a log (stderr not a terminal) a line every
+# PROGRESS_LOG_EVERY s. XLA's slow-compile alarm fires at XLA_BANNER_AFTER s (release builds).
+PROGRESS_AFTER = 20.0
+PROGRESS_TTY_EVERY = 2.0
+PROGRESS_LOG_EVERY = 15.0
+XLA_BANNER_AFTER = 120.0
+BANNER_NOTE = ("(XLA prints its \"Very slow compile? If you want to file a bug…\" banner for any "
+               "compile over 2 min; vacjax's 6/7-DoF programs take that long on a CPU: not a bug)")
+
+_running: dict[int, tuple[str, float]] = {}  # announced compiles in flight: token → (what, start)
+_ticker: threading.Thread | None = None
+_tick = threading.Condition()  # guards _running and _ticker; notified when a compile ends
+_tokens = iter(range(1, 2**62))
+
+
+def _is_tty() -> bool:
+    isatty = getattr(sys.stderr, "isatty", None)
+    try:
+        return bool(isatty and isatty())
+    except ValueError:  # a closed stream
+        return False
+
+
+def _elapsed(seconds: float) -> str:
+    m, s = divmod(int(seconds), 60)
+    return f"{m} min {s:02d} s" if m else f"{s} s"
+
+
+def _ticker_loop() -> None:
+    """Show the oldest compile in flight with its time so far, until none is left."""
+    global _ticker
+    tty = _is_tty()
+    status = None  # the in-place line: a tqdm bar, so it and the project's other bars share rows
+    last_log = None
+    try:
+        while True:
+            with _tick:
+                if not _running:
+                    _ticker = None
+                    return
+                what, since = min(_running.values(), key=lambda ws: ws[1])
+                more = len(_running) - 1
+                age = time.perf_counter() - since
+                if age < PROGRESS_AFTER:
+                    _tick.wait(min(PROGRESS_AFTER - age, PROGRESS_TTY_EVERY))
+                    continue
+            text = f"compiling {what}: {_elapsed(age)}" + (f" (and {more} more)" if more else "")
+            if tty:
+                if status is None:
+                    from tqdm import tqdm
+
+                    status = tqdm(total=None, bar_format="{desc}", desc=text, file=sys.stderr,
+                                  leave=False, dynamic_ncols=True)
+                else:
+                    status.set_description_str(text)
+            elif last_log is None or time.perf_counter() - last_log >= PROGRESS_LOG_EVERY:
+                log(text + " so far …")
+                last_log = time.perf_counter()
+            with _tick:
+                if _running:
+                    _tick.wait(PROGRESS_TTY_EVERY if tty else min(PROGRESS_TTY_EVERY,
+                                                                  PROGRESS_LOG_EVERY))
+    finally:
+        if status is not None:
+            status.close()  # leave=False: the line is erased, the "compiled … in" line follows
+
+
+@contextlib.contextmanager
+def _shown(what: str) -> Iterator[None]:
+    """While the block runs, ``what`` is among the compiles the timer thread may show."""
+    global _ticker
+    token = next(_tokens)
+    with _tick:
+        _running[token] = (what, time.perf_counter())
+        if _ticker is None:
+            _ticker = threading.Thread(target=_ticker_loop, name="vacjax-compile-timer",
+                                       daemon=True)
+            _ticker.start()
+    try:
+        yield
+    finally:
+        with _tick:
+            del _running[token]
+            last = not _running
+            ticker = _ticker
+            _tick.notify_all()
+        if last and ticker is not None and ticker is not threading.current_thread():
+            ticker.join(5.0)  # the timer's line is gone before the next message is printed
+
+
 def compile_program(fn: Callable, *args, what: str, key: Hashable | None = None,
                     compiler_options: dict | None = None, quiet: bool = False) -> Callable:
     """``fn`` (a ``jax.jit`` function, or an already lowered ``jax.stages.Lowered``, then
@@ -101,11 +199,23 @@ def compile_program(fn: Callable, *args, what: str, key: Hashable | None = None,
         if not quiet:
             log(f"compiling {what} …")
         t0 = time.perf_counter()
-        with _compiling():
-            low = lowered if lowered is not None else fn.lower(*args)
-            compiled = low.compile(compiler_options) if compiler_options else low.compile()
+        shown = contextlib.nullcontext() if quiet else _shown(what)
+        try:
+            with _compiling(), shown:
+                low = lowered if lowered is not None else fn.lower(*args)
+                compiled = low.compile(compiler_options) if compiler_options else low.compile()
+        except BaseException:
+            if not quiet:
+                took = time.perf_counter() - t0
+                log(f"compiling {what} failed after {took:.1f} s")
+                if took >= XLA_BANNER_AFTER:
+                    log(BANNER_NOTE)
+            raise
+        took = time.perf_counter() - t0
         if not quiet:
-            log(f"compiled {what} in {time.perf_counter() - t0:.1f} s")
+            log(f"compiled {what} in {took:.1f} s")
+            if took >= XLA_BANNER_AFTER:
+                log(BANNER_NOTE)
         return compiled
 
     if key is None:
@@ -136,12 +246,14 @@ def bar(total: int | None = None, desc: str = "", unit: str = "it", disable: boo
 
 
 def describe_batch(n: int, setup: Any = None) -> str:
-    """``batch 4096 (gen3_planar3, 8000 steps)``-style text for messages."""
+    """``batch 4096 (gen3_planar3, 8 s horizon, 8000 steps)``-style text for messages."""
     text = "1 instance" if n == 1 else f"batch {n}"
     if setup is not None:
         model = getattr(setup, "model", None)
         steps = getattr(setup, "n_steps", None)
-        parts = [str(p) for p in (model, f"{steps} steps" if steps else None) if p]
+        dt = getattr(setup, "dt", None)
+        horizon = f"{steps * dt:g} s horizon" if steps and dt else None
+        parts = [str(p) for p in (model, horizon, f"{steps} steps" if steps else None) if p]
         if parts:
             text += f" ({', '.join(parts)})"
     return text
