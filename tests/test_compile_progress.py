@@ -3,6 +3,7 @@ of a slow compile, and the collector settings of the processes that trace and dr
 
 import gc
 import io
+import pathlib
 import sys
 import threading
 import time
@@ -244,3 +245,39 @@ def test_quiet_and_fast_compiles_show_no_timer(slow, capsys):
     t.join(10)
     assert capsys.readouterr().err == ""
     assert compile_progress._ticker is None
+
+
+# --------------------------------------------------------------------------------------------
+# The tuning gradient's size: its default checkpoint segments leave no remainder scan
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n, segment", [(250, 10), (100, 10), (8000, 80), (1500, 30), (97, 10)])
+def test_default_segment_divides_the_horizon_where_a_divisor_is_near_its_root(n, segment):
+    from vacjax.studies.tune import objective
+
+    assert objective._segment({"segment": 0}, n) == segment
+    assert objective._segment({"segment": 16}, n) == 16  # a segment of the user's own stays
+
+
+def test_the_default_checkpointed_objective_traces_the_step_once_per_segment_kind():
+    """250 steps: 25 checkpointed segments of 10, no scan of 250 mod 16 = 10 leftover steps (a
+    second copy of the step in the forward and the backward program)."""
+    import jax
+    import tomllib
+
+    from vacjax.studies import tune
+    from vacjax.studies.tune import objective
+
+    raw = tomllib.loads((pathlib.Path(__file__).parents[1] / "sweeps" / "tune_tiny.toml")
+                        .read_text())
+    raw["train"]["segment"] = 0
+    spec = tune.load_spec(raw)
+    static = tune.static_of(spec)
+    assert static.setup.n_steps == 250 and static.segment == 10
+    inst = jax.tree.map(lambda x: x[0], tune.training_batch(spec, 0))
+    base = objective.assemble.params_from_config(spec.cfg)
+    jaxpr = jax.make_jaxpr(lambda p, i: objective.instance_terms(
+        static.setup, p, i, static.chatter_eps, static.segment))(base, inst)
+    scans = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan"]
+    assert [e.params["length"] for e in scans] == [25]

@@ -199,8 +199,15 @@ def objective_fn(static: _Static):
 
 
 def _segment(train, n_steps):
+    """train.segment, or for 0 the divisor of n_steps nearest √n_steps within a factor 2 of it
+    (else √n_steps rounded). A segment that divides the horizon leaves no remainder scan, whose
+    second copy of the step (forward and backward) the compiler would otherwise build."""
     seg = int(train["segment"])
-    return seg if seg > 0 else max(int(round(math.sqrt(n_steps))), 1)
+    if seg > 0:
+        return seg
+    root = math.sqrt(n_steps)
+    near = [d for d in range(max(int(root / 2), 1), int(2 * root) + 1) if n_steps % d == 0]
+    return min(near, key=lambda d: (abs(d - root), d)) if near else max(int(round(root)), 1)
 
 
 def static_of(spec: TuneSpec) -> _Static:
