@@ -124,24 +124,24 @@ def test_idealised_ft_noise_has_the_experiment_like_density():
 
 
 def test_paper_sources_cover_the_modules_it_imports():
-    import importlib
+    # in a fresh interpreter: the modules the paper run imports, not those other tests loaded
+    import json
     import pathlib
+    import subprocess
     import sys
 
     import vacjax
     from vacjax.studies.paper import command
 
-    importlib.import_module("vacjax.studies.paper.run")  # the run's own imports
-
+    code = ("import json, sys, vacjax.studies.paper.command, vacjax.studies.paper.run\n"
+            "print(json.dumps({n: m.__file__ for n, m in list(sys.modules.items())\n"
+            "                  if n.startswith('vacjax.') and getattr(m, '__file__', None)}))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
     root = pathlib.Path(vacjax.__file__).parent
     covered = {p for pat in command.SOURCES for p in root.glob(pat)}
-    for name, module in list(sys.modules.items()):
-        f = getattr(module, "__file__", None)
-        if name.startswith("vacjax.") and f and not name.startswith(
-                ("vacjax.studies.sensitivity", "vacjax.studies.tune", "vacjax.bench",
-                 "vacjax.experimental", "vacjax.export_ros2", "vacjax.simulate", "vacjax.docs",
-                 "vacjax.studies.compare", "vacjax.cli")):
-            assert pathlib.Path(f) in covered, f"{name} is not in paper.command.SOURCES"
+    for name, f in json.loads(proc.stdout.splitlines()[-1]).items():
+        assert pathlib.Path(f) in covered, f"{name} is not in paper.command.SOURCES"
 
 
 def test_committed_paper_report_was_made_by_the_current_sources():
