@@ -201,7 +201,7 @@ COMPARE = SWEEP.replace('"controller.delta_scale" = [0.5, 1.0]\n', "").replace(
 [compare]
 baseline = "smc"
 metrics = ["vel_rmse", "chatter_tv"]
-bootstrap = 99
+bootstrap = 100
 
 [[compare.law]]
 label = "smc"
