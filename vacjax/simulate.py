@@ -360,15 +360,10 @@ def _draw_arg(args, cfg):
     """(dist, seed, index) of --draw, validated (None without it)."""
     if getattr(args, "draw", None) is None:
         return None
-    import tomllib
-
-    from vacjax.setup import randomize
+    from vacjax.setup import randomize, schema
 
     path = pathlib.Path(args.draw)
-    try:
-        dist = tomllib.loads(path.read_text()).get("random")
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise config_lib.ConfigError(f"--draw {args.draw!r}: unreadable ({e})") from None
+    dist = schema.read_toml(path, "--draw")[1].get("random")
     if not isinstance(dist, dict):
         raise config_lib.ConfigError(f"--draw {args.draw!r}: expected a TOML file with a "
                                      f"[random] table")

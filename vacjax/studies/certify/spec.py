@@ -100,16 +100,8 @@ def load_spec(source: str | os.PathLike | Mapping[str, Any],
     if isinstance(source, Mapping):
         raw = dict(source)
     else:
-        import tomllib
-
-        path = pathlib.Path(source)
-        if not path.exists():
-            raise ConfigError(f"certify spec {str(path)!r}: file not found")
-        try:
-            raw = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"certify spec {str(path)!r}: not valid TOML ({e})") from None
-        base_dir = path.parent
+        raw = schema.read_toml(source, "certify spec")[1]
+        base_dir = pathlib.Path(source).parent
     for k in raw:
         if k not in TOP_KEYS:
             raise schema.unknown_key(f"certify spec: {k}", raw[k], TOP_KEYS,

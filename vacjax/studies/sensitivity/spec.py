@@ -14,11 +14,11 @@ import hashlib
 import math
 import pathlib
 import re
-import tomllib
 from typing import Any
 
 from vacjax.errors import ConfigError
 from vacjax.setup import config as config_lib
+from vacjax.setup import schema
 from vacjax.setup.scenarios import paper as ps
 
 # Keys that are no configuration key: the sensor noise as a one-sided density (so a reading that
@@ -142,15 +142,9 @@ def _int(where: str, value: Any, lo: int) -> int:
 def load(path: str | pathlib.Path, quick: bool = False) -> Spec:
     """The spec in ``path``, checked (see the module docstring); ``quick`` shrinks its sizes to
     :data:`QUICK`."""
-    p = pathlib.Path(path)
-    if not p.is_file():
-        raise ConfigError(f"spec {str(p)!r}: file not found")
-    data = p.read_bytes()
-    try:
-        tree = tomllib.loads(data.decode())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ConfigError(f"spec {str(p)!r}: not valid TOML ({e})") from None
-    return from_tree(tree, quick=quick, path=str(p), digest=hashlib.sha256(data).hexdigest())
+    text, tree = schema.read_toml(path, "spec")
+    return from_tree(tree, quick=quick, path=str(path),
+                     digest=hashlib.sha256(text.encode()).hexdigest())
 
 
 def from_tree(tree: dict[str, Any], quick: bool = False, path: str = "",

@@ -142,15 +142,7 @@ def load_spec(source: str | os.PathLike | Mapping[str, Any],
     if isinstance(source, Mapping):
         raw = dict(source)
     else:
-        import tomllib
-
-        path = pathlib.Path(source)
-        if not path.exists():
-            raise ConfigError(f"tune spec {str(path)!r}: file not found")
-        try:
-            raw = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"tune spec {str(path)!r}: not valid TOML ({e})") from None
+        raw = schema.read_toml(source, "tune spec")[1]
     known = ("scenario", "config", "random", "params", "objective", "train", "heldout", "tune",
              "evaluation")
     for k in raw:
