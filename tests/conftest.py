@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import os
 import pathlib
+import signal
+import subprocess
+import time
 
 import jax
 import numpy as np
@@ -151,6 +154,27 @@ def small_store(small_spec, tmp_path_factory):
     store = tmp_path_factory.mktemp("sweep") / "full.zarr"
     sweep.run_sweep(small_spec, store, progress=False)
     return store
+
+
+_ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def kill_when(cmd, ready, env=None, timeout=240.0):
+    """Start ``cmd``, SIGKILL it as soon as ``ready()`` is true (polled every ms)."""
+    proc = subprocess.Popen(cmd, cwd=_ROOT, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    t0 = time.monotonic()
+    try:
+        while proc.poll() is None and time.monotonic() - t0 < timeout:
+            if ready():
+                proc.send_signal(signal.SIGKILL)
+                break
+            time.sleep(0.001)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+    return proc.returncode
 
 
 # The default run stays within five minutes on a 2-core CPU with an empty compilation cache:

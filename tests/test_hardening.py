@@ -12,6 +12,7 @@ import sys
 
 import pytest
 
+from conftest import kill_when
 from vacjax import cli, outputs
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -325,24 +326,9 @@ def test_a_store_and_a_link_to_it_are_one_writer(tmp_path):
 # compiles) -------------------------------------------------------------------------------------
 
 
-def _kill_when(cmd, ready, timeout=600.0):
-    import signal
-    import time
-
+def _kill_when(cmd, ready):
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    t0 = time.monotonic()
-    try:
-        while proc.poll() is None and time.monotonic() - t0 < timeout:
-            if ready():
-                proc.send_signal(signal.SIGKILL)
-                break
-            time.sleep(0.005)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait()
+    kill_when(cmd, ready, env=env, timeout=600.0)
 
 
 def _run(argv):

@@ -13,11 +13,11 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 
+from conftest import kill_when
 from vacjax import outputs
 from vacjax.studies import sweep
 
@@ -403,24 +403,6 @@ def test_two_tunes_on_one_output(tmp_path):
 # --- SIGKILL ------------------------------------------------------------------------------------
 
 
-def _kill_when(cmd, ready, env=None, timeout=240.0):
-    """Start ``cmd``, SIGKILL it as soon as ``ready()`` is true (polled every ms)."""
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    t0 = time.monotonic()
-    try:
-        while proc.poll() is None and time.monotonic() - t0 < timeout:
-            if ready():
-                proc.send_signal(signal.SIGKILL)
-                break
-            time.sleep(0.001)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait()
-    return proc.returncode
-
-
 def _env():
     return {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
 
@@ -442,7 +424,7 @@ def test_sigkill_of_a_sweep_leaves_nothing_or_a_valid_store(moment, small_spec, 
 
     cmd = [sys.executable, "-m", "vacjax.cli", "sweep", str(ROOT / "sweeps" / "small.toml"),
            "--out", str(store), "--no-progress"]
-    _kill_when(cmd, ready, env=_env())
+    kill_when(cmd, ready, env=_env())
     if store.exists():
         assert sweep.describe_husk(store) is None
         ver = sweep.verify_store(store)
@@ -460,7 +442,7 @@ def test_sigkill_of_simulate_keeps_one_complete_output(tmp_path):
     assert subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True).returncode == 0
     first = (out / "summary.json").read_bytes()
     cmd[cmd.index("sim.duration=0.2")] = "sim.duration=0.3"
-    _kill_when(cmd, lambda: any(p.name == "summary.json"
+    kill_when(cmd, lambda: any(p.name == "summary.json"
                                 for p in tmp_path.glob(".sim.tmp-*/*")), env=_env())
     files = sorted(p.name for p in out.iterdir())
     assert files == ["figure.png", "summary.json", "trajectory.nc"]
